@@ -9,7 +9,7 @@ STAMP  := $(VENV)/.installed
 CHROMIUM := /usr/bin/chromium
 BROWSER  := $(if $(HYBRIDCAL_CHROMIUM),,$(CHROMIUM))
 
-.PHONY: run demo test lint format bench bench-vision bench-supervisor bench-service clean
+.PHONY: run demo test explore lint format bench bench-vision bench-supervisor bench-service clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -48,6 +48,10 @@ $(CHROMIUM):
 
 test: $(STAMP) $(BROWSER)
 	$(BIN)/python -m pytest
+
+# Property tests with new random examples (the suite itself draws the same ones on every run).
+explore: $(STAMP)
+	HYBRIDCAL_HYPOTHESIS_PROFILE=explore $(BIN)/python -m pytest tests/supervisor
 
 lint: $(STAMP)
 	$(BIN)/ruff check . && $(BIN)/ruff format --check .

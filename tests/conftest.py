@@ -3,12 +3,23 @@
 from __future__ import annotations
 
 import json
+import os
 from importlib import resources
 
 import jsonschema
 import pytest
+from hypothesis import settings
 
 from calib_core.robot import default_robot, default_robot_description
+
+# Property tests: the suite (CI included) draws the same examples on every run, so that a landing
+# is never blocked by an example found for code it did not touch; counterexamples found so far are
+# kept as explicit ``@example``s beside their tests. Exploring for new ones is a developer habit:
+# ``make explore`` (``HYBRIDCAL_HYPOTHESIS_PROFILE=explore``) draws new random examples on every run
+# and keeps the failures it finds in ``.hypothesis/``: add them as ``@example``s when fixing them.
+settings.register_profile("ci", derandomize=True, database=None, print_blob=True)
+settings.register_profile("explore", print_blob=True)
+settings.load_profile(os.environ.get("HYBRIDCAL_HYPOTHESIS_PROFILE", "ci"))
 
 
 @pytest.fixture(scope="session")

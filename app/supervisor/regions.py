@@ -172,9 +172,10 @@ def clip_motion(
     Conservative advancement (sphere tracing): a step never exceeds the current clearance minus
     the floor, and the distance is 1-Lipschitz, so no point of the step comes closer than the
     floor and the segment cannot tunnel through a thin region. The floor is ``margin_mm``; a start
-    already inside the margin (tele-surgical work near tissue) has the floor where it stands, less
-    ``tol_mm``: it may move away or along, never through or closer (a command heading closer is
-    held at the start).
+    already inside the margin (tele-surgical work near tissue), or on it (within ``tol_mm``), has
+    the floor where it stands, less ``tol_mm``: it may move away or along, never through or closer
+    (a command heading closer is held at the start). The second case matters: tracing from a start
+    exactly on the margin has no room at all, and a tool resting against a region could not leave it.
     """
     p0, p1 = np.asarray(start, dtype=float), np.asarray(end, dtype=float)
     if not regions:
@@ -185,12 +186,12 @@ def clip_motion(
         return p1
     u = (p1 - p0) / length
     d0 = dist(p0)
-    if d0 >= margin_mm:
+    if d0 >= margin_mm + tol_mm:
         floor, stop = margin_mm, tol_mm
-    else:
+    else:  # within the margin or on it
         if dist(p0 + min(tol_mm, length) * u) < d0:
             return p0  # heading closer
-        floor, stop = d0 - tol_mm, tol_mm / 2
+        floor, stop = min(d0, margin_mm) - tol_mm, tol_mm / 2
     s = 0.0
     for _ in range(10_000):
         room = dist(p0 + s * u) - floor

@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 
@@ -366,8 +366,18 @@ def test_no_tunnelling_through_a_thin_mesh():
     margin=st.floats(0.0, 8.0),
 )
 @settings(max_examples=150, deadline=None)
+# Found in CI: a start exactly on the margin heading straight away was held where it was (a tool
+# resting against a region could not leave it).
+@example(start=np.array([12.0, 0.0, 0.0]), end=np.array([13.0, 0.0, 0.0]), margin=0.0)
+# Found in CI: a segment that only grazes the margin (tangent at its end) is stopped where its
+# distance comes within the tolerance of the margin, short of the end: within the contract below.
+@example(start=np.array([0.0, 1.0, 12.0]), end=np.array([0.0, 0.0, 12.0]), margin=0.0)
 def test_clipped_motion_never_comes_closer_than_the_margin(start, end, margin):
-    """Against a sphere, where the first contact along the segment is known in closed form."""
+    """Against a sphere, where the first contact along the segment is known in closed form.
+
+    The contract, to the tolerance: the clipped point lies on the segment, never past its first
+    crossing into the margin; it is the end, or a point within ``TOL`` of the margin from which the
+    command heads closer (stopping there is the clip; stopping anywhere else would freeze the tool)."""
     sphere = Sphere(np.zeros(3), 12.0)
     if sphere.distance(start) < margin:
         return  # the start-inside-margin case is tested on its own
@@ -384,12 +394,24 @@ def test_clipped_motion_never_comes_closer_than_the_margin(start, end, margin):
     b, c = float(np.dot(start, u)), float(np.dot(start, start)) - (12.0 + margin) ** 2
     disc = b * b - c
     s_hit = -b - math.sqrt(disc) if disc > 0 else math.inf
-    if not (0 <= s_hit <= length):
-        assert np.array_equal(out, end)  # nothing in the way: the command is kept
-    else:
+    if 0 <= s_hit <= length:
         assert s_out <= s_hit + 1e-9  # never past the boundary
-        assert sphere.distance(out) >= margin - 1e-9
-        assert sphere.distance(out) <= margin + TOL + 1e-6  # ... and stops at it
+    if np.array_equal(out, end):
+        return
+    assert margin - 1e-9 <= sphere.distance(out) <= margin + TOL + 1e-6  # stopped at the margin ...
+    assert np.dot(out, u) < 0  # ... where the command heads closer (d/ds |p| = p·u / |p|)
+
+
+@pytest.mark.parametrize("offset", [0.0, 0.4 * TOL, -0.4 * TOL])
+def test_a_tool_resting_on_the_margin_may_leave_it_but_not_come_closer(offset):
+    """Teleoperation holds the tool at the margin; from there (exactly on it, or within the
+    tolerance either side) a command away or along the boundary is kept, one inward is held."""
+    sphere, margin = Sphere(np.zeros(3), 12.0), 5.0
+    start = np.array([12.0 + margin + offset, 0.0, 0.0])
+    away, along = start + [10.0, 0, 0], start + [0, 3.0, 0]
+    assert np.array_equal(clip_motion([sphere], start, away, margin), away)
+    assert np.array_equal(clip_motion([sphere], start, along, margin), along)
+    assert np.array_equal(clip_motion([sphere], start, start - [4.0, 0, 0], margin), start)
 
 
 @pytest.mark.parametrize("region", ["thin_box", "sphere"])
