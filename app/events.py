@@ -30,17 +30,18 @@ class EventHub:
         self._loop = loop
 
     def subscribe(self) -> tuple[int, asyncio.Queue]:
+        """A new subscriber: its id and its queue (read it on the event loop)."""
         q: asyncio.Queue = asyncio.Queue(self.QUEUE)
         with self._lock:
-            sid = next(self._ids)
-            self._subscribers[sid] = q
-            self._dropped[sid] = 0
-        return sid, q
+            subscriber = next(self._ids)
+            self._subscribers[subscriber] = q
+            self._dropped[subscriber] = 0
+        return subscriber, q
 
-    def unsubscribe(self, sid: int) -> None:
+    def unsubscribe(self, subscriber: int) -> None:
         with self._lock:
-            self._subscribers.pop(sid, None)
-            self._dropped.pop(sid, None)
+            self._subscribers.pop(subscriber, None)
+            self._dropped.pop(subscriber, None)
 
     @property
     def subscribers(self) -> int:
@@ -60,15 +61,16 @@ class EventHub:
     def _deliver(self, message: dict) -> None:
         with self._lock:
             items = list(self._subscribers.items())
-        for sid, q in items:
+        for subscriber, q in items:
             if q.full():
                 q.get_nowait()
-                self._dropped[sid] = self._dropped.get(sid, 0) + 1
+                self._dropped[subscriber] = self._dropped.get(subscriber, 0) + 1
             q.put_nowait(message)
 
-    def take_dropped(self, sid: int) -> int:
+    def take_dropped(self, subscriber: int) -> int:
+        """How many messages ``subscriber`` lost since the last call (its queue was full)."""
         with self._lock:
-            n = self._dropped.get(sid, 0)
+            n = self._dropped.get(subscriber, 0)
             if n:
-                self._dropped[sid] = 0
+                self._dropped[subscriber] = 0
             return n

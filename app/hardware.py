@@ -22,15 +22,16 @@ import numpy as np
 from calib_core.errors import InputError
 from calib_core.robot import HybridRobot
 from calib_core.se3 import Array
-from calib_core.simulate import SimulationConfig, sample_poses, visible
+from calib_core.simulate import SimulationConfig
 from calib_core.vision.camera import StereoCamera, default_stereo_camera
 from calib_core.vision.tracking import StereoFrame
+from calib_core.workspace import IN_IMAGES, TRACKABLE_VIEW, sample_poses, visible
 
-# Where the robot keeps the board when it moves on its own (home, planned poses and the paths to
-# them): well inside both images (the estimate of T_a, T_b may be ~100 mm off before the first
-# solve), near enough and frontal enough for squares of ≳ 8 px, which the tracker finds reliably
-# (tilted 50° at 1.5 m, squares of ~5 px failed about 1 frame in 400).
-TRACKABLE_VIEW = {"image_margin_px": 80.0, "depth_range_mm": (500.0, 1300.0), "max_tilt_deg": 40.0}
+
+def simulator_truth() -> tuple[Array, Array]:
+    """The simulated robot's true ``T_a``, ``T_b`` (4, 4) each: the seed's identified values (Table 1)."""
+    truth = SimulationConfig()
+    return truth.T_a, truth.T_b
 
 
 class HardwareError(RuntimeError):
@@ -42,8 +43,8 @@ class SimulatedRobot:
 
     def __init__(self, robot: HybridRobot, T_a: Array, T_b: Array, *, seed: int = 7):
         self.model, self.T_a, self.T_b = robot, T_a, T_b
-        cfg = SimulationConfig(T_a=T_a, T_b=T_b, stereo=default_stereo_camera(), **TRACKABLE_VIEW)
-        q, p = sample_poses(robot, cfg, np.random.default_rng(seed))
+        view = TRACKABLE_VIEW.seen_by(default_stereo_camera())
+        q, p = sample_poses(robot, 1, view=view, T_a=T_a, T_b=T_b, rng=np.random.default_rng(seed))
         self._q, self._p = q[0].copy(), p[0].copy()
         self.home = (self._q.copy(), self._p.copy())
         self._target: tuple[Array, Array] | None = None
@@ -104,7 +105,7 @@ class SimulatedCamera:
         self.camera = camera or default_stereo_camera()
         self.rows, self.cols = robot.model.pattern_rows, robot.model.pattern_cols
         self.square = float(np.linalg.norm(robot.model.pattern[1] - robot.model.pattern[0]))  # row-major grid
-        self.cfg = SimulationConfig(stereo=self.camera, image_margin_px=5.0)
+        self.view = IN_IMAGES.seen_by(self.camera)
         self._renderer = LiveRenderer(self.camera, self.rows, self.cols, self.square, seed=seed)
         self._lock = threading.Lock()  # the renderer's generator is not thread-safe
         self.alive = True  # False: a dead camera (no frames)
@@ -115,7 +116,7 @@ class SimulatedCamera:
         t = time.monotonic()
         T = self.robot.true_platform_pose()
         w, h = self.camera.image_size
-        if not visible(self.robot.model, T[None], self.cfg)[0]:
+        if not visible(self.robot.model, T[None], self.view)[0]:
             blank = np.full((h, w), 40, np.uint8)
             return StereoFrame(blank, blank.copy(), t)
         with self._lock:

@@ -1,14 +1,18 @@
 """The FastAPI application factory and its lifespan.
 
 ``create_app(settings)`` builds everything a running service needs; the lifespan opens the
-database (migrating it), starts the runtime (hardware, tracking, the supervisor's ticks) and the
-viser viewer, and stops them in reverse order. The robot always starts in ``standby``.
+database (migrating it), builds the runtime (hardware, the supervisor with its audit log resumed)
+and the services over it, restores the forbidden regions and the calibration in force, starts
+the runtime (tracking, the supervisor's ticks) and the viser viewer, and stops them in reverse
+order. The robot always starts in ``standby``. Errors become HTTP answers here, once, from
+:data:`app.errors.ERROR_TABLE`.
 """
 
 from __future__ import annotations
 
 import asyncio
 import gc
+import json
 import logging
 import sys
 from contextlib import asynccontextmanager
@@ -20,14 +24,19 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
+from app.api import api_router
 from app.auth import TokenCache
-from app.calibration import Calibrations, Conflict, NotFound
 from app.db import open_database
+from app.errors import ERROR_TABLE, STATUS_CODES, Unauthorized, http_error
 from app.events import EventHub
 from app.runtime import Runtime
+from app.services.audit import AuditStore
+from app.services.capture import CaptureService
+from app.services.regions import RegionService
+from app.services.sessions import SessionService
 from app.settings import Settings
-from calib_core.errors import HybridCalError
 
 log = logging.getLogger("hybridcal")
 
@@ -73,10 +82,20 @@ class BodyLimit:
         await self.app(scope, replay, send)
 
     async def _too_large(self, send):
-        body = f'{{"detail":"request body over the limit of {self.limit} bytes"}}'.encode()
+        detail = f"request body over the limit of {self.limit} bytes"
+        body = json.dumps({"detail": detail, "code": STATUS_CODES[413]}).encode()
         headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
         await send({"type": "http.response.start", "status": 413, "headers": headers})
         await send({"type": "http.response.body", "body": body})
+
+
+HTTP_METHODS = ("GET", "POST", "PUT", "PATCH", "DELETE")
+
+
+def _routed(request: Request, method: str) -> bool:
+    """Whether some route of the app takes ``method`` on the request's path."""
+    scope = {**request.scope, "method": method}
+    return any(route.matches(scope)[0] is Match.FULL for route in request.app.router.routes)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -84,15 +103,22 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        app.state.hub.bind(asyncio.get_running_loop())
+        hub: EventHub = app.state.hub
+        hub.bind(asyncio.get_running_loop())
         db = open_database(settings.url)
-        runtime = Runtime(settings, db, app.state.hub)
-        app.state.db, app.state.runtime = db, runtime
+        audit = AuditStore(db, robot_id=settings.robot_id)
+        runtime = Runtime(settings, hub=hub, audit_store=audit)
+        regions = RegionService(db, robot_id=settings.robot_id, supervisor=runtime.supervisor, hub=hub)
+        regions.load()
+        sessions = SessionService(db, robot_id=settings.robot_id, default_robot=runtime.robot_description)
+        in_force = sessions.in_force()
+        if in_force is not None:
+            result_id, result, activated_at = in_force
+            runtime.activate(result, activated_at=activated_at, result_id=result_id, actor="system (restored on start)")
+        app.state.db, app.state.runtime, app.state.audit = db, runtime, audit
+        app.state.regions, app.state.sessions = regions, sessions
+        app.state.capture = CaptureService(sessions, runtime, hub, data_dir=settings.data_dir)
         app.state.tokens = TokenCache(db)
-        app.state.calibrations = Calibrations(
-            db, settings.robot_id, runtime.robot_description, settings.data_dir, runtime.stereo
-        )
-        app.state.capture_lock = asyncio.Lock()
         viewer = None
         try:
             if settings.viewer_port:
@@ -124,39 +150,34 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.hub = EventHub()
 
-    from app.api.routes import router
+    app.include_router(api_router)
 
-    app.include_router(router)
+    def _error(status: int, detail, code: str, error: str | None = None, headers: dict | None = None):
+        body = {"detail": detail, "code": code} | ({"error": error} if error else {})
+        return JSONResponse(body, status_code=status, headers=headers)
 
-    @app.exception_handler(HybridCalError)
-    async def _core_error(_: Request, exc: HybridCalError):
-        return JSONResponse({"detail": str(exc), "error": type(exc).__name__}, status_code=422)
+    async def _mapped(_: Request, exc: Exception):
+        status, code = http_error(exc)
+        headers = {"WWW-Authenticate": "Bearer"} if isinstance(exc, Unauthorized) else None
+        return _error(status, str(exc), code, type(exc).__name__, headers)
 
-    @app.exception_handler(NotFound)
-    async def _not_found(_: Request, exc: NotFound):
-        return JSONResponse({"detail": str(exc)}, status_code=404)
-
-    @app.exception_handler(Conflict)
-    async def _conflict(_: Request, exc: Conflict):
-        return JSONResponse({"detail": str(exc)}, status_code=409)
+    for cls in ERROR_TABLE:  # the handler maps by the table; anything else is a bug (a 500)
+        app.add_exception_handler(cls, _mapped)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(request: Request, exc: StarletteHTTPException):
+        """The framework's own answers (unknown path, wrong method)."""
         headers = dict(exc.headers or {})
         if exc.status_code == 405:  # Starlette names only the first route's methods; a path has several
-            methods = set()
-            for route in router.routes:  # the API's own routes (FastAPI wraps them once included)
-                regex = getattr(route, "path_regex", None)
-                if regex is not None and regex.match(request.url.path) and getattr(route, "methods", None):
-                    methods |= route.methods
-            headers["Allow"] = ", ".join(sorted(methods))
-        return JSONResponse({"detail": exc.detail}, status_code=exc.status_code, headers=headers)
+            headers["Allow"] = ", ".join(m for m in HTTP_METHODS if _routed(request, m))
+        code = STATUS_CODES.get(exc.status_code, f"http_{exc.status_code}")
+        return _error(exc.status_code, exc.detail, code, headers=headers)
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(_: Request, exc: RequestValidationError):
         # The default handler echoes the input back, which can be megabytes: keep the reasons only.
         errors = [{"loc": e.get("loc"), "msg": e.get("msg"), "type": e.get("type")} for e in exc.errors()[:20]]
-        return JSONResponse({"detail": errors}, status_code=422)
+        return _error(422, errors, STATUS_CODES[422])
 
     if settings.cors_origins:
         app.add_middleware(

@@ -10,7 +10,8 @@ Started by the service's lifespan:
 
 Every audit entry is written to the database inside the supervisor's event (the sink runs before
 the event returns), so an acknowledged mode change is on disk. On start the log is resumed from
-the database and its chain verified; the supervisor always starts in ``standby``.
+the database and its chain verified; the supervisor always starts in ``standby``. Entering
+``standby`` or ``fault`` holds the robot where it is (a transition listener, inside the event).
 """
 
 from __future__ import annotations
@@ -22,18 +23,16 @@ from collections import deque
 from datetime import UTC, datetime
 
 import numpy as np
-from sqlalchemy import select
 
-from app.db import AuditEntry, Database, InForce, Region, ResultRow
 from app.events import EventHub
-from app.hardware import Hardware, make_hardware
+from app.hardware import Hardware, make_hardware, simulator_truth
+from app.numbers import finite_or_none
+from app.services.audit import AuditStore
 from app.settings import Settings
-from app.supervisor import AuditLog, CalibrationInForce, Mode, Supervisor, SupervisorConfig
-from app.supervisor.regions import Box, Capsule, Mesh, Sphere
-from app.supervisor.regions import Region as RegionShape
+from app.supervisor import AuditLog, CalibrationInForce, Event, Mode, Outcome, Supervisor, SupervisorConfig, Transition
 from app.tracking_worker import TrackingProcess, WorkerSpec, prioritise_this_thread
-from calib_core.robot import HybridRobot, default_robot, default_robot_description
-from calib_core.simulate import SimulationConfig
+from calib_core.formats import default_robot, default_robot_description, mean_position_error_mm
+from calib_core.robot import HybridRobot
 from calib_core.vision.tracking import TrackedPose
 
 log = logging.getLogger("hybridcal")
@@ -42,49 +41,20 @@ TRACK_HZ = 30.0
 TOOL_EVENT_HZ = 10.0
 
 
-def region_shape(kind: str, name: str, params: dict) -> RegionShape:
-    """A supervisor region from its stored form (validated by the API's schemas)."""
-    a = lambda key: np.asarray(params[key], dtype=float)  # noqa: E731
-    if kind == "sphere":
-        return Sphere(a("centre"), float(params["radius"]), name)
-    if kind == "box":
-        rot = a("rotation") if params.get("rotation") is not None else np.eye(3)
-        return Box(a("centre"), a("half_extents"), rot, name)
-    if kind == "capsule":
-        return Capsule(a("a"), a("b"), float(params["radius"]), name)
-    if kind == "mesh":
-        return Mesh(a("vertices"), np.asarray(params["faces"], dtype=int), name)
-    raise ValueError(f"unknown region kind {kind!r}")
-
-
-def error_mm_of(result: dict) -> float:
-    """Mean |t_c − t_m| after calibration (mm), the supervisor's calibration-quality guard.
-
-    Not the seed's Eq. (11) ``position_mm``: that is the twists' ``v`` difference, which mixes the
-    measured pose's rotation noise times its distance from the camera into "position"."""
-    return float(result["summary"]["after"]["distance_mm"]["mean"])
-
-
 class Runtime:
     """Owns the supervisor and the devices for one robot."""
 
-    def __init__(self, settings: Settings, db: Database, hub: EventHub):
-        self.settings, self.db, self.hub = settings, db, hub
+    def __init__(self, settings: Settings, *, hub: EventHub, audit_store: AuditStore):
+        self.settings, self.hub, self.audit_store = settings, hub, audit_store
         self.robot_id = settings.robot_id
         self.robot_description = default_robot_description()
         self.robot: HybridRobot = default_robot()
-        truth = SimulationConfig()
-        self.hardware: Hardware = make_hardware(self.robot, sim=settings.sim, T_a=truth.T_a, T_b=truth.T_b)
+        T_a_true, T_b_true = simulator_truth()
+        self.hardware: Hardware = make_hardware(self.robot, sim=settings.sim, T_a=T_a_true, T_b=T_b_true)
         self.stereo = self.hardware.camera.camera
         self.last_track: TrackedPose | None = None
         self._tracking = TrackingProcess(
-            WorkerSpec(
-                self.robot_description,
-                truth.T_a.tolist(),
-                truth.T_b.tolist(),
-                self.robot.serial.dof,
-                TRACK_HZ,
-            ),
+            WorkerSpec(self.robot_description, T_a_true.tolist(), T_b_true.tolist(), self.robot.serial.dof, TRACK_HZ),
             self._observe_track,
         )
         self.audit_verification = None
@@ -99,21 +69,16 @@ class Runtime:
             robot=self.robot,
             audit=self._resume_audit(),
         )
-        self.reload_regions()
-        self._load_calibration_in_force()
+        self.supervisor.add_transition_listener(self._hold_outside_motion_modes)
         self._stop = threading.Event()
         self._first_frame = threading.Event()
         self._track_stats: deque = deque(maxlen=300)  # (receipt time, latency, valid, capture interval)
         self._last_failure: tuple | None = None
         self._threads: list[threading.Thread] = []
-        self._last_mode = self.supervisor.mode
 
     # ------------------------------------------------------------------------- persistence
     def _resume_audit(self) -> AuditLog:
-        with self.db.session() as s:
-            rows = s.scalars(select(AuditEntry).where(AuditEntry.robot_id == self.robot_id).order_by(AuditEntry.seq))
-            entries = [r.entry for r in rows]
-        audit = AuditLog(sink=self._persist_audit, entries=entries)
+        audit = AuditLog(sink=self._persist_audit, entries=self.audit_store.entries())
         self.audit_verification = audit.verify()
         if not self.audit_verification.ok:
             log.error("the stored audit log does not verify: %s", self.audit_verification.reason)
@@ -121,31 +86,18 @@ class Runtime:
 
     def _persist_audit(self, entry: dict) -> None:
         """The audit sink: durable before the event returns; then published."""
-        with self.db.session() as s:
-            s.add(AuditEntry(robot_id=self.robot_id, seq=entry["seq"], hash=entry["hash"], entry=entry))
+        self.audit_store.append(entry)
         self._status_version += 1  # GET /mode must not answer from a snapshot older than this event
         self.hub.publish("audit", entry=entry)
         if entry["from"] != entry["to"]:
             self.hub.publish(
                 "mode", mode=entry["to"], previous=entry["from"], reason=entry["reason"], event=entry["event"]
             )
-            if entry["to"] in (Mode.STANDBY.value, Mode.FAULT.value):
-                self.hardware.robot.stop()  # standby and fault hold the robot where it is
 
-    def reload_regions(self) -> None:
-        with self.db.session() as s:
-            rows = s.scalars(select(Region).where(Region.robot_id == self.robot_id).order_by(Region.id)).all()
-            shapes = [region_shape(r.kind, r.name, r.params) for r in rows]
-        self.supervisor.set_regions(shapes)
-
-    def _load_calibration_in_force(self) -> None:
-        with self.db.session() as s:
-            row = s.get(InForce, self.robot_id)
-            if row is None:
-                return
-            res = s.get(ResultRow, row.result_id)
-            activated = row.activated_at
-        self.activate(res.result, activated_at=activated, result_id=res.id, actor="system (restored on start)")
+    def _hold_outside_motion_modes(self, t: Transition) -> None:
+        """Standby and fault hold the robot where it is, from the moment the mode changes."""
+        if t.mode in (Mode.STANDBY, Mode.FAULT):
+            self.hardware.robot.stop()
 
     def activate(self, result: dict, *, activated_at: datetime, result_id: int, actor: str):
         """Put a result in force in the supervisor (its age counts from ``activated_at``)."""
@@ -156,10 +108,22 @@ class Runtime:
             np.asarray(result["T_a"], float),
             np.asarray(result["T_b"], float),
             self.supervisor.clock() - age,
-            error_mm_of(result),
+            mean_position_error_mm(result),
             str(result_id),
         )
         return self.supervisor.set_calibration(cal, actor=actor)
+
+    def take_over(self, *, actor: str, reason: str = "") -> Outcome:
+        """The surgeon engages the handles (``POST /mode/takeover``): always accepted but in ``fault``."""
+        self.hardware.handles.engaged = True
+        self.supervisor.observe_handles(True)
+        return self.supervisor.takeover(actor=actor, reason=reason)
+
+    def release_handles(self, *, actor: str) -> Outcome:
+        """The surgeon lets go of the handles: ``tele_surgical`` holds in ``standby``."""
+        self.hardware.handles.engaged = False
+        self.supervisor.observe_handles(False)
+        return self.supervisor.handle(Event.HANDLES_RELEASED, actor=actor)
 
     @property
     def calibration(self) -> CalibrationInForce | None:
@@ -229,14 +193,35 @@ class Runtime:
             self._stop.wait(max(period - (time.monotonic() - now), 0.0))
 
     # ----------------------------------------------------------------------------- status
+    def robot_status(self) -> dict:
+        """``GET /robot``: the robot, its joints now, and the calibration in force."""
+        q, p = self.hardware.robot.joints()
+        cal = self.calibration
+        return {
+            "robot_id": self.robot_id,
+            "description": self.robot_description,
+            "simulated": self.hardware.simulated,
+            "q_serial": q.tolist(),
+            "q_parallel": p.tolist(),
+            "moving": self.hardware.robot.moving,
+            "calibration_in_force": None
+            if cal is None
+            else {
+                "result_id": int(cal.id) if cal.id.isdigit() else cal.id,
+                "T_a": cal.T_a.tolist(),
+                "T_b": cal.T_b.tolist(),
+                "error_mm": cal.error_mm,
+            },
+        }
+
     def tool_status(self) -> dict:
         sup = self.supervisor
-        g = sup._last_guards or sup.guard_values(entering=sup.mode is not Mode.ACTIVE)
+        g = sup.last_guards or sup.guard_values(entering=sup.mode is not Mode.ACTIVE)
         p = sup.tool_position()
         return {
             "position_mm": None if p is None else [float(v) for v in p],
             "nearest_region": g.get("nearest_region"),
-            "distance_mm": _finite_or_none(g.get("distance_mm")),
+            "distance_mm": finite_or_none(g.get("distance_mm")),
             "risk": g.get("risk"),
             "pose_age_s": g.get("pose_age_s"),
             "tracking_fresh": g.get("tracking_fresh"),
@@ -299,7 +284,3 @@ class Runtime:
             ],
             "handles_engaged": bool(self.hardware.handles.engaged),
         }
-
-
-def _finite_or_none(v):
-    return v if isinstance(v, (int, float)) and np.isfinite(v) else None

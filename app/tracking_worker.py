@@ -52,10 +52,10 @@ def _worker(spec: WorkerSpec, joints, alive, conn, stop) -> None:  # pragma: no 
     prioritise_this_thread()  # the worker's one thread
     cv2.setNumThreads(1)  # one core's worth of work: OpenCV's thread pool would only fight the service
     from calib_core.formats import parse_robot
-    from calib_core.simulate import SimulationConfig, visible
     from calib_core.vision.camera import default_stereo_camera
     from calib_core.vision.render import LiveRenderer
     from calib_core.vision.tracking import Tracker
+    from calib_core.workspace import IN_IMAGES, visible
 
     robot = parse_robot(spec.robot_description)
     T_a, T_b = np.asarray(spec.T_a), np.asarray(spec.T_b)
@@ -63,7 +63,7 @@ def _worker(spec: WorkerSpec, joints, alive, conn, stop) -> None:  # pragma: no 
     square = float(np.linalg.norm(robot.pattern[1] - robot.pattern[0]))
     renderer = LiveRenderer(camera, robot.pattern_rows, robot.pattern_cols, square, seed=11)
     tracker = Tracker(camera, robot.pattern, robot.pattern_rows, robot.pattern_cols)
-    view = SimulationConfig(stereo=camera, image_margin_px=5.0)
+    view = IN_IMAGES.seen_by(camera)
     w, h = camera.image_size
     blank = np.full((h, w), 40, np.uint8)
     period = 1.0 / spec.rate_hz

@@ -35,11 +35,11 @@ import numpy as np
 import scipy
 
 from calib_core import se3
-from calib_core.formats import MeasurementSet, parse_measurements
+from calib_core.formats import MeasurementSet, default_robot, default_robot_description, parse_measurements
 from calib_core.identification import calibrate
 from calib_core.identification.initial import robot_world_hand_eye
 from calib_core.registration import umeyama
-from calib_core.robot import HybridRobot, default_robot, default_robot_description
+from calib_core.robot import HybridRobot
 from calib_core.simulate import SimulationConfig, ray_covariance, simulate
 
 Array = np.ndarray
@@ -77,7 +77,7 @@ def opencv_fit(ms: MeasurementSet, method: str) -> tuple[Array, Array]:
     robot = ms.robot
     Y = np.stack([p.points_camera for p in ms.poses])
     T_camera_platform = umeyama(robot.pattern, Y)  # (P, 4, 4), the 30 pose fits in one call
-    P = robot.parallel.forward_kinematics(np.stack([p.q_parallel for p in ms.poses]))
+    P = robot.parallel.platform_position(np.stack([p.q_parallel for p in ms.poses]))
     G = robot.serial.forward_kinematics(np.stack([p.q_serial for p in ms.poses]))
     M = T_camera_platform @ se3.inverse(se3.translation(P))
     return robot_world_hand_eye(M, G, method=method)
@@ -108,7 +108,7 @@ def left_delta(T_est: Array, T_true: Array) -> Array:
 def model_geometry(robot: HybridRobot, ms: MeasurementSet, T_a: Array, T_b: Array) -> tuple[Array, Array, Array]:
     """Predicted corners ŷ (P, N, 3), ``T_camera_flange`` (P, 4, 4) and z = T_b u (P, N, 3)."""
     G = robot.serial.forward_kinematics(np.stack([p.q_serial for p in ms.poses]))
-    P = robot.parallel.forward_kinematics(np.stack([p.q_parallel for p in ms.poses]))
+    P = robot.parallel.platform_position(np.stack([p.q_parallel for p in ms.poses]))
     u = robot.pattern[None, :, :] + P[:, None, :]  # corners in the parallel base frame
     z = u @ T_b[:3, :3].T + T_b[:3, 3]  # corners in the flange frame
     T_af = T_a @ G

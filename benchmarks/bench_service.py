@@ -570,7 +570,7 @@ def put_calibration_in_force(srv: Server, tokens: dict) -> dict:
     every GET /mode also predicts the platform from the joints (the consistency guard)."""
     import httpx
 
-    from calib_core.robot import default_robot, default_robot_description
+    from calib_core.formats import default_robot, default_robot_description
     from calib_core.simulate import SimulationConfig, simulate
 
     tech = {"Authorization": f"Bearer {tokens['technician']}"}
@@ -597,7 +597,7 @@ def component_costs(repeats: int = 2000) -> dict:
     from app.auth import TokenCache, authenticate, create_token
     from app.db import open_database
     from app.supervisor import CalibrationInForce, Supervisor, SupervisorConfig
-    from calib_core.robot import default_robot
+    from calib_core.formats import default_robot
     from calib_core.simulate import SimulationConfig
 
     def timed(fn) -> float:
@@ -625,9 +625,9 @@ def component_costs(repeats: int = 2000) -> dict:
     robot = default_robot()
     truth = SimulationConfig()
     sup = Supervisor(SupervisorConfig(tool_offset_mm=tuple(float(v) for v in robot.tool_point)), robot=robot)
-    from calib_core.simulate import sample_poses
+    from calib_core.workspace import ViewLimits, sample_poses
 
-    q, p = sample_poses(robot, truth, np.random.default_rng(7))
+    q, p = sample_poses(robot, 1, view=ViewLimits(), T_a=truth.T_a, T_b=truth.T_b, rng=np.random.default_rng(7))
     sup.observe_joints(q[0], p[0])
     sup.observe_pose(robot.forward(q[0], p[0], truth.T_a, truth.T_b), time.monotonic())
     out["supervisor status, no calibration in force"] = timed(sup.status)

@@ -44,7 +44,7 @@ from app.supervisor import (  # noqa: E402
 )
 from app.supervisor.regions import icosphere as library_icosphere  # noqa: E402
 from app.supervisor.table import Mode  # noqa: E402
-from calib_core.robot import default_robot  # noqa: E402
+from calib_core.formats import default_robot  # noqa: E402
 from calib_core.se3 import exp_se3  # noqa: E402
 from calib_core.simulate import TABLE1_IDENTIFIED_XI_A, TABLE1_IDENTIFIED_XI_B  # noqa: E402
 

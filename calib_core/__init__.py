@@ -5,7 +5,8 @@ the contract: mm and rad, ``T_x_y`` maps y-coordinates to x, twists ``(v, w)``.
 """
 
 from .errors import ConvergenceError, HybridCalError, IdentifiabilityError, InputError, ReachError
-from .robot import HybridRobot, default_robot, default_robot_description, pattern_grid
+from .formats import default_robot, default_robot_description
+from .robot import HybridRobot, pattern_grid
 
 __all__ = [
     "ConvergenceError",

@@ -81,8 +81,7 @@ def _relative(path: Path, start: Path) -> str:
 def _cmd_simulate(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from .formats import parse_robot, read_json, write_json_atomic
-    from .robot import default_robot_description
+    from .formats import default_robot_description, parse_robot, read_json, write_json_atomic
     from .simulate import SimulationConfig, simulate
 
     images = _images_folder(args.images) if args.images else None
@@ -108,7 +107,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         from .vision.camera import StereoCamera, default_stereo_camera
 
         board = _rendered_board(raw, robot)
-        cfg.stereo = StereoCamera.load(args.stereo) if args.stereo else default_stereo_camera()
+        cfg.view = cfg.view.seen_by(StereoCamera.load(args.stereo) if args.stereo else default_stereo_camera())
         # Check the output folders now, not after rendering every image.
         for path in (Path(args.output), Path(truth_path)):
             folder = path.parent if str(path.parent) else Path(".")
@@ -146,7 +145,7 @@ def _write_images(images: Path, cfg, data, board: tuple[int, int, float], output
     digits = max(3, len(str(cfg.n_poses - 1)))
     meas_dir, truth_dir = output.parent, truth.parent
     for i, (T, pose) in enumerate(zip(data.T_camera_platform, data.measurements["poses"], strict=True)):
-        pair = render_pair(cfg.stereo, T, rows, cols, square, rng=rng)
+        pair = render_pair(cfg.view.stereo, T, rows, cols, square, rng=rng)
         refs = {}
         for side, image in zip(("left", "right"), pair, strict=True):
             path = images / f"pose_{i:0{digits}d}_{side}.png"
@@ -155,7 +154,7 @@ def _write_images(images: Path, cfg, data, board: tuple[int, int, float], output
             refs[side] = _relative(path, meas_dir)
         pose["images"] = refs
     stereo_path = images / "stereo.yaml"
-    cfg.stereo.save(stereo_path)
+    cfg.view.stereo.save(stereo_path)
     data.truth["stereo"] = _relative(stereo_path, truth_dir)
 
 

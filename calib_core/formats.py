@@ -13,6 +13,7 @@ import math
 import os
 import tempfile
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +30,8 @@ MEASUREMENTS_FORMAT = "hybrid-calibration-measurements/1"
 RESULT_FORMAT = "hybrid-calibration-result/1"
 TRUTH_FORMAT = "hybrid-calibration-truth/1"
 MIN_POSES = 3
+DEFAULT_ROBOT = "scorbot_er4u_triglide.json"
+"""The robot description shipped in ``calib_core/data`` (see docs/robot.md for its sources)."""
 
 
 @dataclass(frozen=True)
@@ -301,7 +304,7 @@ def parse_pose(p: Any, robot: HybridRobot, w: str = "pose", *, check_reach: bool
         robot.serial.check_limits(qs, label=f"{w}.q_serial")
         robot.parallel.check_stroke(qp, label=f"{w}.q_parallel")
         try:
-            robot.parallel.forward_kinematics(qp)
+            robot.parallel.platform_position(qp)
         except InputError as exc:
             raise type(exc)(f"{w}: {exc}") from None
     return Pose(qs, qp, pts, T, ordered, cov)
@@ -372,3 +375,24 @@ def measurements_to_json(
         out["noise"] = {"lateral_mm": noise.lateral_mm, "depth_mm": noise.depth_mm}
     out["poses"] = poses
     return out
+
+
+# ----------------------------------------------------------------------------- results (§3)
+def mean_position_error_mm(result: dict) -> float:
+    """Mean ``|t_c − t_m|`` over the poses after calibration (mm) of a result file (§3): the
+    calibration-quality figure the service's checks and the supervisor's guard use.
+
+    Not the seed's Eq. (11) ``position_mm``: that is the twists' ``v`` difference, which mixes the
+    measured pose's rotation noise times its distance from the camera into "position"."""
+    return float(result["summary"]["after"]["distance_mm"]["mean"])
+
+
+# ------------------------------------------------------------------------- shipped robot
+def default_robot_description() -> dict:
+    """The shipped SCORBOT-ER 4u + triglide description as a JSON-ready dict (contract §1)."""
+    return json.loads(resources.files("calib_core.data").joinpath(DEFAULT_ROBOT).read_text())
+
+
+def default_robot() -> HybridRobot:
+    """The shipped SCORBOT-ER 4u + triglide robot."""
+    return parse_robot(default_robot_description())

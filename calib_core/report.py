@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .identification import Calibration
+from .identification import IdentificationResult
 
 _AXES = ("v_x mm", "v_y mm", "v_z mm", "w_x rad", "w_y rad", "w_z rad")
 
@@ -18,7 +18,7 @@ def _bar(value: float, scale: float, width: int = 28) -> str:
     return "#" * n
 
 
-def format_report(cal: Calibration, nominal: tuple[np.ndarray, np.ndarray] | None = None) -> str:
+def format_report(cal: IdentificationResult, nominal: tuple[np.ndarray, np.ndarray] | None = None) -> str:
     """The report as text (Table 1 with std; Fig. 6 as per-pose bars; summary before/after)."""
     j = cal.to_json()
     lines = [

@@ -6,9 +6,7 @@ serial base in the camera frame and ``T_b`` the parallel base in the flange fram
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
-from importlib import resources
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -17,9 +15,6 @@ from . import se3
 from .se3 import Array
 from .serial import SerialArm
 from .triglide import Triglide
-
-DEFAULT_ROBOT = "scorbot_er4u_triglide.json"
-"""The robot description shipped in ``calib_core/data`` (see docs/robot.md for its sources)."""
 
 
 @dataclass(frozen=True)
@@ -36,7 +31,7 @@ class HybridRobot:
     def check(self, q_serial: ArrayLike, q_parallel: ArrayLike) -> None:
         """Raise :class:`~calib_core.errors.ReachError` if any pose is off limits or unreachable."""
         self.serial.check_limits(q_serial)
-        self.parallel.forward_kinematics(q_parallel)
+        self.parallel.platform_position(q_parallel)
 
     def parallel_base_to_camera(self, q_serial: ArrayLike, T_a: Array, T_b: Array) -> Array:
         """``T_camera_parallelbase = T_a F_serial(q) T_b``, ``(..., n) -> (..., 4, 4)``."""
@@ -44,7 +39,7 @@ class HybridRobot:
 
     def forward(self, q_serial: ArrayLike, q_parallel: ArrayLike, T_a: Array, T_b: Array) -> Array:
         """``T_0^4 = T_a F_serial(q) T_b F_parallel(p)`` (seed Eq. 4): platform in camera, (..., 4, 4)."""
-        return self.parallel_base_to_camera(q_serial, T_a, T_b) @ self.parallel.transform(q_parallel)
+        return self.parallel_base_to_camera(q_serial, T_a, T_b) @ self.parallel.forward_kinematics(q_parallel)
 
     def tool_in_camera(self, q_serial: ArrayLike, q_parallel: ArrayLike, T_a: Array, T_b: Array) -> Array:
         """The tool point in the camera frame (..., 3), mm."""
@@ -63,19 +58,6 @@ def pattern_grid(rows: int, cols: int, square_mm: float) -> Array:
     y = (np.arange(rows) - (rows - 1) / 2) * square_mm
     X, Y = np.meshgrid(x, y)
     return np.stack([X.ravel(), Y.ravel(), np.zeros(rows * cols)], axis=1)
-
-
-def default_robot_description() -> dict:
-    """The shipped SCORBOT-ER 4u + triglide description as a JSON-ready dict (contract §1)."""
-    text = resources.files("calib_core.data").joinpath(DEFAULT_ROBOT).read_text()
-    return json.loads(text)
-
-
-def default_robot() -> HybridRobot:
-    """The shipped SCORBOT-ER 4u + triglide robot."""
-    from .formats import parse_robot  # formats imports this module
-
-    return parse_robot(default_robot_description())
 
 
 def twist_of(T: Array) -> Array:

@@ -10,15 +10,13 @@ away from the camera in every visible pose and ``T_camera_platform`` is near the
 frontal view, as in the seed's Fig. 6 (where the errors of Eqs. 11–12 are small).
 
 Poses are drawn uniformly within the joint limits and the triglide's stroke and kept only when
-the whole chessboard is in the camera's field of view, in front of it, and facing it within
-``max_tilt_deg``. Corner noise is Gaussian with ``σ_lateral`` across and ``σ_depth`` along the
-viewing ray, as a stereo camera's is.
+the whole chessboard is in the camera's view (:mod:`calib_core.workspace`). Corner noise is
+Gaussian with ``σ_lateral`` across and ``σ_depth`` along the viewing ray, as a stereo camera's is.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -27,9 +25,7 @@ from .errors import InputError
 from .formats import TRUTH_FORMAT, NoiseModel, measurements_to_json
 from .robot import HybridRobot
 from .se3 import Array
-
-if TYPE_CHECKING:  # only for the annotation: keep OpenCV out of the import of this module
-    from .vision.camera import StereoCamera
+from .workspace import ViewLimits, sample_poses
 
 TABLE1_NOMINAL_XI_A = np.array([0.0, 0.0, 600.0, 0.0, 0.0, 0.0])
 TABLE1_NOMINAL_XI_B = np.array([0.0, 0.0, 10.0, 0.0, 0.0, 0.0])
@@ -50,12 +46,8 @@ class SimulationConfig:
     nominal: tuple[Array, Array] | None = field(
         default_factory=lambda: (se3.exp_se3(TABLE1_NOMINAL_XI_A), se3.exp_se3(TABLE1_NOMINAL_XI_B))
     )
-    max_tilt_deg: float = 60.0
-    field_of_view: tuple[float, float] = (0.5, 0.4)  # max |x/z|, |y/z| of every corner
-    depth_range_mm: tuple[float, float] = (300.0, 2000.0)
+    view: ViewLimits = field(default_factory=ViewLimits)  # where poses are drawn (calib_core.workspace)
     write_noise_model: bool = False  # put the true σ's into the file (else the solver estimates them)
-    stereo: StereoCamera | None = None  # if set, every corner must also be inside both of its images
-    image_margin_px: float = 20.0  # … at least this far from the border (room for a corner detector)
 
 
 @dataclass
@@ -84,68 +76,6 @@ def ray_covariance(points: Array, lateral_mm: float, depth_mm: float) -> Array:
     return lateral_mm**2 * (np.eye(3) - rr) + depth_mm**2 * rr
 
 
-def visible(robot: HybridRobot, T_camera_platform: Array, cfg: SimulationConfig) -> Array:
-    """Whether each platform pose (P, 4, 4) shows the whole board to the camera, facing it."""
-    pts = robot.pattern_in_camera(T_camera_platform)  # (P, N, 3)
-    z = pts[..., 2]
-    fx, fy = cfg.field_of_view
-    in_view = (
-        (z > cfg.depth_range_mm[0]).all(-1)
-        & (z < cfg.depth_range_mm[1]).all(-1)
-        & (np.abs(pts[..., 0] / z) < fx).all(-1)
-        & (np.abs(pts[..., 1] / z) < fy).all(-1)
-    )
-    # OpenCV's pattern convention: the printed side faces the platform's −z, so a camera sees the
-    # board when the platform's z axis points away from it (T_camera_platform ≈ I when frontal).
-    normal = T_camera_platform[:, :3, 2]
-    line_of_sight = T_camera_platform[:, :3, 3] / np.linalg.norm(T_camera_platform[:, :3, 3], axis=1, keepdims=True)
-    facing = np.sum(normal * line_of_sight, axis=1) > np.cos(np.deg2rad(cfg.max_tilt_deg))
-    ok = in_view & facing
-    if cfg.stereo is not None:
-        ok &= _in_both_images(pts, ok, cfg.stereo, cfg.image_margin_px)
-    return ok
-
-
-def _in_both_images(pts: Array, candidates: Array, stereo: StereoCamera, margin: float) -> Array:
-    """Whether all corners (P, N, 3) project (with distortion) inside both images, ``margin`` px in.
-
-    Only ``candidates`` (P,) are projected: they are in front of the left camera, and
-    ``projectPoints`` of a point behind a camera returns a meaningless pixel. The right camera's
-    depth is checked too, for rigs with a large baseline or toe-in.
-    """
-    out = np.zeros(len(pts), dtype=bool)
-    idx = np.flatnonzero(candidates)
-    if idx.size == 0:
-        return out
-    X = pts[idx].reshape(-1, 3)
-    left, right = stereo.project(X)
-    inside = stereo.in_image(left, margin) & stereo.in_image(right, margin) & (stereo.to_right(X)[:, 2] > 0)
-    out[idx] = inside.reshape(len(idx), -1).all(axis=1)
-    return out
-
-
-def sample_poses(robot: HybridRobot, cfg: SimulationConfig, rng: np.random.Generator) -> tuple[Array, Array]:
-    """``cfg.n_poses`` visible joint configurations ``(q_serial (P, n), q_parallel (P, 3))``."""
-    lim = robot.serial.limits
-    lo, hi = robot.parallel.stroke
-    qs, qp = [], []
-    have = 0
-    for _ in range(1000):
-        batch = 512
-        q = rng.uniform(lim[:, 0], lim[:, 1], size=(batch, len(lim)))
-        p = rng.uniform(lo, hi, size=(batch, 3))
-        T = robot.forward(q, p, cfg.T_a, cfg.T_b)
-        ok = visible(robot, T, cfg)
-        qs.append(q[ok])
-        qp.append(p[ok])
-        have += int(ok.sum())
-        if have >= cfg.n_poses:
-            break
-    if have < cfg.n_poses:
-        raise InputError("could not find enough poses that show the chessboard to the camera")
-    return np.concatenate(qs)[: cfg.n_poses], np.concatenate(qp)[: cfg.n_poses]
-
-
 def simulate(robot: HybridRobot, raw_robot: dict, cfg: SimulationConfig) -> SimulatedData:
     """A measurement file and its truth for ``robot`` (``raw_robot`` is its JSON description)."""
     if cfg.n_poses < 1:
@@ -153,7 +83,7 @@ def simulate(robot: HybridRobot, raw_robot: dict, cfg: SimulationConfig) -> Simu
     if cfg.lateral_mm < 0 or cfg.depth_mm < 0:
         raise InputError("noise sigmas must be non-negative")
     rng = np.random.default_rng(cfg.seed)
-    q_s, q_p = sample_poses(robot, cfg, rng)
+    q_s, q_p = sample_poses(robot, cfg.n_poses, view=cfg.view, T_a=cfg.T_a, T_b=cfg.T_b, rng=rng)
     T = robot.forward(q_s, q_p, cfg.T_a, cfg.T_b)
     pts = robot.pattern_in_camera(T)
     noisy = pts + ray_noise(pts, cfg.lateral_mm, cfg.depth_mm, rng)

@@ -49,7 +49,7 @@ class Triglide:
         p = np.asarray(p, dtype=float)
         return self.rail_origins + p[..., :, None] * self.rail_directions - self.platform_joints
 
-    def forward_kinematics(self, p: ArrayLike) -> Array:
+    def platform_position(self, p: ArrayLike) -> Array:
         """Platform origin ``P`` (..., 3) in the parallel base frame for slider values ``p`` (..., 3).
 
         Three-sphere intersection in closed form: subtracting sphere 1 from spheres 2 and 3 leaves
@@ -82,16 +82,17 @@ class Triglide:
         n_unit = n_unit * np.where(n_unit[..., 2:3] * self._branch_sign < 0, -1.0, 1.0)
         return c[..., 0, :] + x + np.sqrt(h2)[..., None] * n_unit
 
-    def transform(self, p: ArrayLike) -> Array:
-        """``F_parallel(p) = T_parallelbase_platform``, a pure translation. ``(..., 3) -> (..., 4, 4)``."""
-        return se3.translation(self.forward_kinematics(p))
+    def forward_kinematics(self, p: ArrayLike) -> Array:
+        """``F_parallel(p) = T_parallelbase_platform`` (seed Eq. 4), a pure translation to
+        :meth:`platform_position`. ``(..., 3) -> (..., 4, 4)``, as :meth:`SerialArm.forward_kinematics`."""
+        return se3.translation(self.platform_position(p))
 
     def inverse_kinematics(self, P: ArrayLike) -> Array:
         """Slider values ``p`` (3,) that put the platform origin at ``P`` (3,), parallel base frame.
 
         Per rail, ``|P + b_i − origin_i − p_i d_i| = L_i`` is a quadratic in ``p_i``; of its two
         roots we take the one whose limb ``P − c_i`` points to the ``branch`` side, which for the
-        shipped geometry is the assembly mode :meth:`forward_kinematics` returns (its other root
+        shipped geometry is the assembly mode :meth:`platform_position` returns (its other root
         lies far off the stroke). Where both roots are on the stroke, ``p`` is still a valid
         inverse (``FK(p) = P``) but need not be the one a given ``FK`` input had. Raises
         :class:`ReachError` when ``P`` is out of reach or needs a slider off its stroke.
@@ -119,7 +120,7 @@ class Triglide:
         singular configuration (coplanar limbs).
         """
         p = np.asarray(p, dtype=float)
-        limbs = self.forward_kinematics(p) - self.sphere_centres(p)
+        limbs = self.platform_position(p) - self.sphere_centres(p)
         if abs(np.linalg.det(limbs)) < 1e-9 * np.prod(self.limb_lengths):
             raise ReachError(f"the triglide is singular at q_parallel = {p.tolist()} mm")
         return np.linalg.solve(limbs, np.diag(np.sum(limbs * self.rail_directions, axis=-1)))

@@ -10,7 +10,7 @@ import jsonschema
 import pytest
 from hypothesis import settings
 
-from calib_core.robot import default_robot, default_robot_description
+from calib_core.formats import default_robot, default_robot_description
 
 # Property tests: the suite (CI included) draws the same examples on every run, so that a landing
 # is never blocked by an example found for code it did not touch; counterexamples found so far are

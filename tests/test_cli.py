@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from calib_core.robot import default_robot
+from calib_core.formats import default_robot
 
 _SCRIPT = Path(sys.executable).with_name("hybridcal")
 HYBRIDCAL = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "calib_core.cli"]

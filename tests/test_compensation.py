@@ -19,7 +19,7 @@ import pytest
 
 from calib_core.compensation import compensate, compensate_closed_loop, platform_target
 from calib_core.errors import ReachError
-from calib_core.robot import default_robot
+from calib_core.formats import default_robot
 from calib_core.se3 import exp_se3
 from calib_core.simulate import TABLE1_IDENTIFIED_XI_A, TABLE1_IDENTIFIED_XI_B
 
@@ -75,7 +75,7 @@ def test_targets_moved_a_few_mm_inside_the_workspace_are_reached():
 def test_platform_target_is_the_forward_models_platform_position():
     for q, p, target in reachable_targets(10, seed=4):
         P = platform_target(ROBOT, T_A, T_B, q, target)
-        assert np.allclose(P, ROBOT.parallel.forward_kinematics(p), atol=1e-9)
+        assert np.allclose(P, ROBOT.parallel.platform_position(p), atol=1e-9)
 
 
 @pytest.mark.parametrize(
@@ -101,8 +101,8 @@ def test_just_past_the_end_of_the_stroke_is_refused_and_just_inside_is_not():
     inside = ROBOT.tool_in_camera(q, [HI - 0.01, 30.0, 30.0], T_A, T_B)
     assert compensate(ROBOT, T_A, T_B, q, inside).reachable
     # Past the end: the platform position slider 0 would need at HI + 0.5 (found by extrapolating FK).
-    P_in = ROBOT.parallel.forward_kinematics([HI - 0.5, 30.0, 30.0])
-    P_edge = ROBOT.parallel.forward_kinematics([HI, 30.0, 30.0])
+    P_in = ROBOT.parallel.platform_position([HI - 0.5, 30.0, 30.0])
+    P_edge = ROBOT.parallel.platform_position([HI, 30.0, 30.0])
     P_out = P_edge + (P_edge - P_in)  # ≈ slider 0 at HI + 0.5
     T_pb = ROBOT.parallel_base_to_camera(q, T_A, T_B)
     outside = T_pb[:3, :3] @ P_out + T_pb[:3, 3]
@@ -192,7 +192,7 @@ def test_a_correction_that_leaves_the_workspace_is_refused_with_the_reason():
     target = ROBOT.tool_in_camera(q, [HI, 30.0, 30.0], T_A, T_B)
     T_pb = ROBOT.parallel_base_to_camera(q, T_A, T_B)
     push = T_pb[:3, :3] @ (
-        ROBOT.parallel.forward_kinematics([HI - 1, 30, 30]) - ROBOT.parallel.forward_kinematics([HI, 30, 30])
+        ROBOT.parallel.platform_position([HI - 1, 30, 30]) - ROBOT.parallel.platform_position([HI, 30, 30])
     )
     push = 3.0 * push / np.linalg.norm(push)  # the real tool lands 3 mm back along slider 0's motion
 

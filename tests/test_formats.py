@@ -166,7 +166,7 @@ def test_non_unit_axes_are_normalised(raw_robot, robot):
     q = rng.uniform(lim[:, 0], lim[:, 1], size=(10, len(lim)))
     p = rng.uniform(*robot.parallel.stroke, size=(10, 3))
     np.testing.assert_allclose(r.serial.forward_kinematics(q), robot.serial.forward_kinematics(q), atol=1e-9)
-    np.testing.assert_allclose(r.parallel.forward_kinematics(p), robot.parallel.forward_kinematics(p), atol=1e-9)
+    np.testing.assert_allclose(r.parallel.platform_position(p), robot.parallel.platform_position(p), atol=1e-9)
 
 
 # ----------------------------------------------------------------------------- atomic writes

@@ -1,7 +1,10 @@
-"""Request bodies: strict shapes, finite numbers, size limits — bad input is a 422, never a 500.
+"""The API's data shapes, per resource: request bodies (``*In``) and answers (``*Out``).
 
-The numeric content is validated again by the core against the robot (joint limits, stroke,
-number of pattern points), with the core's messages.
+Request bodies are strict — shapes, finite numbers, size limits — so bad input is a 422, never a
+500; the numeric content is validated again by the core against the robot (joint limits,
+stroke, number of pattern points), with the core's messages. Answers are typed so that OpenAPI
+shows them; the contract's own files (measurements §2, result §3) are typed by their main keys
+and carry the rest as they are. Units: mm, rad; times ISO 8601 UTC.
 """
 
 from __future__ import annotations
@@ -158,7 +161,293 @@ RegionIn = Annotated[SphereRegion | BoxRegion | CapsuleRegion | MeshRegion, Fiel
 
 class ErrorOut(BaseModel):
     """Every 4xx answer: ``detail`` is a sentence, or for malformed requests a list of
-    ``{loc, msg, type}`` (pydantic's reasons); ``error`` names the core's error class, if any."""
+    ``{loc, msg, type}`` (pydantic's reasons); ``code`` a stable identifier to branch on
+    (``app/errors.py``); ``error`` the error class raised, if any."""
 
     detail: str | list[dict[str, Any]]
+    code: str | None = None
     error: str | None = None
+
+
+# ============================================================================== answers
+Matrix4 = list[list[float]]
+
+
+class Out(BaseModel):
+    """An answer's shape (documentation and serialisation; the service builds it)."""
+
+
+class HealthOut(Out):
+    status: Literal["ok"]
+
+
+class MeOut(Out):
+    role: str
+    label: str
+    may: list[str]  # the actions of app.auth.PERMISSIONS this role may do
+
+
+# ---------------------------------------------------------------------------------- mode
+class AlarmOut(Out):
+    name: str
+    priority: Literal["high", "medium"]
+    time: str  # ISO, the latest occurrence
+    reason: str
+    acknowledged: bool
+
+
+class ModeOut(Out):
+    """``GET /mode`` (contract §6) and the answer of every mode action."""
+
+    mode: str
+    since: str  # ISO
+    reason: str
+    allowed: list[str]  # the targets a request would reach now
+    alarms: list[AlarmOut]  # unacknowledged
+    handles_engaged: bool
+
+
+class ModeGraphOut(Out):
+    table: dict[str, Any]  # modes, events, one rule per (mode, event)
+    dot: str  # the transitions as a Graphviz digraph
+
+
+# --------------------------------------------------------------------------------- audit
+class VerificationOut(Out):
+    ok: bool
+    entries: int
+    first_bad: int | None
+    reason: str
+
+
+class AuditOut(Out):
+    total: int
+    entries: list[dict[str, Any]]  # hash-chained entries, oldest first (app.supervisor.audit)
+    verification: VerificationOut
+
+
+# ------------------------------------------------------------------------ robot, tracking
+class InForceOut(Out):
+    result_id: int | str
+    T_a: Matrix4
+    T_b: Matrix4
+    error_mm: float  # mean |t_c − t_m| after calibration
+
+
+class RobotOut(Out):
+    robot_id: str
+    description: dict[str, Any]  # contract §1
+    simulated: bool
+    q_serial: list[float]
+    q_parallel: list[float]
+    moving: bool
+    calibration_in_force: InForceOut | None
+
+
+class MillisecondsOut(Out):
+    median: float | None
+    max: float | None
+
+
+class FailureOut(Out):
+    age_s: float
+    status: str
+    reason: str
+
+
+class TrackingOut(Out):
+    """The camera tracking's health over its last ~10 s (only ``frames`` before the first one)."""
+
+    frames: int
+    rate_hz: float | None = None
+    latency_ms: MillisecondsOut | None = None  # capture to the supervisor
+    capture_interval_ms: MillisecondsOut | None = None
+    processing_ms: MillisecondsOut | None = None
+    invalid: int | None = None
+    last_failure: FailureOut | None = None
+    max_pose_age_ms: float | None = None
+
+
+class ToolOut(Out):
+    position_mm: list[float] | None  # camera frame
+    nearest_region: str | None
+    distance_mm: float | None
+    risk: str | None
+    pose_age_s: float | None
+    tracking_fresh: bool | None
+    speed_limit_mm_s: float | None
+
+
+# -------------------------------------------------------------------------- calibrations
+class SessionOut(Out):
+    id: str
+    robot_id: str
+    created_at: str
+    created_by: str
+    pose_count: int
+    excluded_count: int
+    robot: dict[str, Any]  # contract §1
+    nominal: dict[str, Any] | None
+    latest_result_id: int | None = None  # a single session's answer only
+
+
+class PoseOut(Out):
+    """A stored pose (contract §2 item) and where it came from; listings without ``full`` carry
+    only the joints, ``ordered`` and ``images``."""
+
+    index: int
+    excluded: bool
+    source: str  # "api" or "capture"
+    created_at: str
+    q_serial: list[float] | None = None
+    q_parallel: list[float] | None = None
+    points_camera: list[list[float]] | None = None
+    points_covariance: list[list[list[float]]] | None = None
+    T_camera_platform: Matrix4 | None = None
+    ordered: bool | None = None
+    images: dict[str, str] | None = None
+
+
+class CaptureMeasurementOut(Out):
+    T_camera_pattern: Matrix4
+    pixel_sigma: float
+    epipolar_rms_px: float
+    reprojection_rms_px: float | None
+
+
+class CapturedPoseOut(PoseOut):
+    measurement: CaptureMeasurementOut
+
+
+class MeasurementsOut(Out):
+    """The contract's measurement file (§2)."""
+
+    model_config = ConfigDict(extra="allow")
+    format: str
+    units: dict[str, str]
+    robot: dict[str, Any]
+    poses: list[dict[str, Any]]
+
+
+class ResultOut(Out):
+    """The contract's result file (§3), with ``result_id`` and the session's ``pose_indices``."""
+
+    model_config = ConfigDict(extra="allow")
+    format: str
+    method: str
+    T_a: Matrix4
+    T_b: Matrix4
+    xi_a: list[float]
+    xi_b: list[float]
+    std: dict[str, list[float]]
+    residuals: dict[str, Any]
+    summary: dict[str, Any]
+    iterations: int
+    converged: bool
+    solve_seconds: float
+    result_id: int
+    pose_indices: list[int]
+
+
+class ObservabilityOut(Out):
+    poses: int
+    condition_number: float | None  # None: the parameters are not determined yet
+
+
+class NextPoseOut(Out):
+    q_serial: list[float]
+    q_parallel: list[float]
+    information_gain: float
+    condition_number: float | None
+    condition_number_after: float | None
+    poses: int
+    candidates: int
+
+
+class ActivationOut(Out):
+    result_id: int
+    activated_at: str
+    error_mm: float
+    reason: str
+
+
+class CheckOut(Out):
+    id: str
+    check: str
+    value: Any
+    limit: Any
+    passed: bool
+    blocking: bool
+    refusal: str | None = None  # what activate answers when a blocking check fails
+
+
+class ReviewOut(Out):
+    result_id: int
+    checks: list[CheckOut]
+    passed: bool  # every blocking check passes
+    nominal_xi: dict[str, list[float]] | None
+
+
+class PoseResidualOut(Out):
+    index: int
+    excluded: bool
+    source: str
+    rms_mm: float
+    max_mm: float
+
+
+class StatisticsOut(Out):
+    poses: int
+    corners: int
+    rms_mm: float
+    median_mm: float
+    p95_mm: float
+    max_mm: float
+    worst_pose: int
+
+
+class ToolTipOut(Out):
+    result_id: int
+    position_mm: list[float]
+    sigma_mm: list[float]
+    rms_mm: float
+    bound95_mm: float
+
+
+class InspectionOut(Out):
+    source: str | None  # where T_a, T_b come from
+    poses: list[PoseResidualOut]
+    statistics: StatisticsOut | None
+    tool_tip: ToolTipOut | None
+    observability: ObservabilityOut
+
+
+class CornersOut(Out):
+    index: int
+    excluded: bool
+    source: str
+    measured_mm: list[list[float]]
+    predicted_mm: list[list[float]]
+    residual_mm: list[float]
+    rms_mm: float
+    max_mm: float
+
+
+# ------------------------------------------------------------------------ viewer, regions
+class ViewerOut(Out):
+    port: int | None  # None: the service runs without a viewer
+    selection: str | None
+
+
+class SelectionOut(Out):
+    selection: str
+    rms_mm: float
+    max_mm: float
+
+
+class RegionOut(Out):
+    id: int
+    name: str
+    kind: str
+    params: dict[str, Any]  # mm, camera frame (as created)
+    created_at: str

@@ -2,17 +2,17 @@
 such as PostgreSQL) and Alembic migrations."""
 
 from .engine import Database, open_database
-from .models import ApiToken, AuditEntry, Base, CalibrationSession, InForce, PoseRow, Region, ResultRow
+from .models import ApiToken, AuditEntry, Base, InForce, PoseRow, RegionRow, ResultRow, SessionRow
 
 __all__ = [
     "ApiToken",
     "AuditEntry",
     "Base",
-    "CalibrationSession",
     "Database",
     "InForce",
     "PoseRow",
-    "Region",
+    "RegionRow",
     "ResultRow",
+    "SessionRow",
     "open_database",
 ]

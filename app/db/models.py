@@ -40,7 +40,7 @@ class Base(DeclarativeBase):
     type_annotation_map: ClassVar = {dict: JSON, list: JSON}
 
 
-class CalibrationSession(Base):
+class SessionRow(Base):
     """One calibration procedure: the robot description and nominal values it started from."""
 
     __tablename__ = "calibration_sessions"
@@ -73,7 +73,7 @@ class PoseRow(Base):
     images: Mapped[dict | None] = mapped_column(NullableJSON, nullable=True)  # {"left": path, "right": path}
     source: Mapped[str] = mapped_column(String(32), default="api")  # "api" or "capture"
     excluded: Mapped[bool] = mapped_column(Boolean, default=False)
-    session: Mapped[CalibrationSession] = relationship(back_populates="poses")
+    session: Mapped[SessionRow] = relationship(back_populates="poses")
 
 
 class ResultRow(Base):
@@ -99,8 +99,9 @@ class InForce(Base):
     activated_by: Mapped[str] = mapped_column(String(64))
 
 
-class Region(Base):
-    """A forbidden region in the camera frame (mm): sphere, box, capsule or mesh."""
+class RegionRow(Base):
+    """A forbidden region as stored: its kind and params (mm, camera frame), from which
+    :func:`app.supervisor.regions.region_from_params` makes the shape the supervisor checks."""
 
     __tablename__ = "regions"
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)

@@ -8,7 +8,7 @@
 
 from .audit import AuditLog, verify
 from .regions import Box, Capsule, Margins, Mesh, Sphere, clearance, clip_motion
-from .supervisor import CalibrationInForce, Outcome, Supervisor, SupervisorConfig
+from .supervisor import CalibrationInForce, Outcome, Supervisor, SupervisorConfig, Transition
 from .table import TABLE, Event, Mode, table_dot, table_json
 
 __all__ = [
@@ -25,6 +25,7 @@ __all__ = [
     "Sphere",
     "Supervisor",
     "SupervisorConfig",
+    "Transition",
     "clearance",
     "clip_motion",
     "table_dot",

@@ -1,22 +1,37 @@
-"""Forbidden regions in the camera (global) frame, their signed distances, risk and active constraints.
+"""Forbidden regions in the camera (global) frame: their geometry, risk and active constraints.
 
-Signed distance: negative inside a region, positive outside, in mm. Shapes: spheres, oriented
-boxes, capsules (swept spheres along a segment) and closed triangle meshes (sign by the generalised
-winding number, which stays right for meshes with small defects). The risk of a tool position
-follows from its distance to the nearest region and the configured margins; the velocity limit
-shrinks linearly to zero at the exit margin; in tele-surgical mode a commanded motion that would
-come closer than the margin is clipped at that boundary (an active constraint, as in Acrobot and
-MAKO).
+This module owns every region's geometry; the supervisor, the service (stored regions) and the 3D
+viewer call it. Signed distance: negative inside a region, positive outside, in mm. Shapes:
+spheres, oriented boxes, capsules (swept spheres along a segment) and closed triangle meshes
+(sign by the generalised winding number, which stays right for meshes with small defects). Every
+shape gives its signed ``distance(p)`` and the ``nearest_point(p)`` of its surface, with
+``|p − nearest_point(p)| = |distance(p)|``. Regions are stored as ``(kind, params)``
+(:func:`region_from_params`). The risk of a tool position follows from its distance to the
+nearest region and the configured margins; the velocity limit shrinks linearly to zero at the
+exit margin; in tele-surgical mode a commanded motion that would come closer than the margin is
+clipped at that boundary (an active constraint, as in Acrobot and MAKO).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 Array = np.ndarray
+
+
+def _unit_or(v: Array, fallback: Array) -> Array:
+    n = np.linalg.norm(v)
+    return v / n if n > 1e-12 else fallback
+
+
+def perpendicular(v: Array) -> Array:
+    """A unit vector perpendicular to ``v`` (3,)."""
+    e = np.eye(3)[int(np.argmin(np.abs(v)))]
+    return _unit_or(np.cross(v, e), np.array([1.0, 0.0, 0.0]))
 
 
 @dataclass(frozen=True)
@@ -27,6 +42,10 @@ class Sphere:
 
     def distance(self, p: Array) -> float:
         return float(np.linalg.norm(p - self.centre) - self.radius)
+
+    def nearest_point(self, p: ArrayLike) -> Array:
+        """The surface point (3,) nearest ``p`` (3,), mm (at the centre: any, the +x one)."""
+        return self.centre + self.radius * _unit_or(np.asarray(p, float) - self.centre, np.array([1.0, 0.0, 0.0]))
 
 
 @dataclass(frozen=True)
@@ -42,6 +61,20 @@ class Box:
         inside = min(float(q.max()), 0.0)
         return float(outside + inside)
 
+    def nearest_point(self, p: ArrayLike) -> Array:
+        """The surface point (3,) nearest ``p`` (3,), mm: clamped into the box from outside, out
+        through the nearest face from inside."""
+        R, h = self.rotation, self.half_extents
+        local = R.T @ (np.asarray(p, float) - self.centre)
+        q = np.abs(local) - h
+        if np.any(q > 0):
+            local = np.clip(local, -h, h)
+        else:
+            k = int(np.argmax(q))
+            local = local.copy()
+            local[k] = h[k] if local[k] >= 0 else -h[k]
+        return self.centre + R @ local
+
 
 @dataclass(frozen=True)
 class Capsule:
@@ -50,10 +83,19 @@ class Capsule:
     radius: float
     name: str = "capsule"
 
-    def distance(self, p: Array) -> float:
+    def _axis_point(self, p: Array) -> Array:
         ab = self.b - self.a
-        s = np.clip(np.dot(p - self.a, ab) / max(np.dot(ab, ab), 1e-300), 0.0, 1.0)
-        return float(np.linalg.norm(p - (self.a + s * ab)) - self.radius)
+        s = np.clip(np.dot(p - self.a, ab) / max(float(np.dot(ab, ab)), 1e-300), 0.0, 1.0)
+        return self.a + s * ab
+
+    def distance(self, p: Array) -> float:
+        return float(np.linalg.norm(p - self._axis_point(p)) - self.radius)
+
+    def nearest_point(self, p: ArrayLike) -> Array:
+        """The surface point (3,) nearest ``p`` (3,), mm (on the axis: any, perpendicular to it)."""
+        p = np.asarray(p, float)
+        c = self._axis_point(p)
+        return c + self.radius * _unit_or(p - c, perpendicular(_unit_or(self.b - self.a, np.eye(3)[2])))
 
 
 @dataclass(frozen=True)
@@ -70,8 +112,14 @@ class Mesh:
         object.__setattr__(self, "_lo", tri.reshape(-1, 3).min(axis=0))
         object.__setattr__(self, "_hi", tri.reshape(-1, 3).max(axis=0))
 
+    def nearest_point(self, p: ArrayLike) -> Array:
+        """The surface point (3,) nearest ``p`` (3,), mm."""
+        p = np.asarray(p, float)
+        pts = closest_points_on_triangles(p, self._tri)
+        return pts[int(np.argmin(np.sum((pts - p) ** 2, axis=1)))]
+
     def unsigned_distance(self, p: Array) -> float:
-        return float(np.sqrt(_point_triangle_distance2(p, self._tri).min()))
+        return float(np.sqrt(np.sum((closest_points_on_triangles(p, self._tri) - p) ** 2, axis=1).min()))
 
     def winding_number(self, p: Array) -> float:
         """Generalised winding number (Jacobson et al. 2013): ≈ 1 inside, ≈ 0 outside."""
@@ -92,10 +140,30 @@ class Mesh:
 
 
 Region = Sphere | Box | Capsule | Mesh
+REGION_KINDS = ("sphere", "box", "capsule", "mesh")
 
 
-def _point_triangle_distance2(p: Array, tri: Array) -> Array:
-    """Squared distance from point p (3,) to each triangle (F, 3, 3) (Ericson, Real-Time Collision Detection §5.1.5)."""
+def region_from_params(kind: str, params: dict[str, Any], *, name: str) -> Region:
+    """A region from its stored form: ``kind`` and its ``params`` (mm, camera frame) as the API's
+    region bodies carry them (validated there); ValueError for an unknown kind."""
+    a = lambda key: np.asarray(params[key], dtype=float)  # noqa: E731
+    if kind == "sphere":
+        return Sphere(a("centre"), float(params["radius"]), name)
+    if kind == "box":
+        rot = a("rotation") if params.get("rotation") is not None else np.eye(3)
+        return Box(a("centre"), a("half_extents"), rot, name)
+    if kind == "capsule":
+        return Capsule(a("a"), a("b"), float(params["radius"]), name)
+    if kind == "mesh":
+        return Mesh(a("vertices"), np.asarray(params["faces"], dtype=int), name)
+    raise ValueError(f"unknown region kind {kind!r}: one of {', '.join(REGION_KINDS)}")
+
+
+def closest_points_on_triangles(p: Array, tri: Array) -> Array:
+    """The point of each triangle ``tri`` (F, 3, 3) closest to ``p`` (3,); (F, 3), same frame.
+
+    Ericson, Real-Time Collision Detection §5.1.5: the Voronoi region of ``p`` (a vertex, an edge,
+    or the face) decides, all triangles at once; degenerate triangles fall to their edges."""
     a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
     ab, ac, ap = b - a, c - a, p - a
     d1, d2 = np.einsum("ij,ij->i", ab, ap), np.einsum("ij,ij->i", ac, ap)
@@ -126,7 +194,7 @@ def _point_triangle_distance2(p: Array, tri: Array) -> Array:
     pick((d6 >= 0) & (d5 <= d6), c)
     pick((d3 >= 0) & (d4 <= d3), b)
     pick((d1 <= 0) & (d2 <= 0), a)
-    return np.sum((p - closest) ** 2, axis=1)
+    return closest
 
 
 @dataclass(frozen=True)
@@ -150,18 +218,26 @@ class Clearance:
     speed_limit_mm_s: float
 
 
-def clearance(regions: list[Region], tool: ArrayLike, margins: Margins) -> Clearance:
-    """Distance to the nearest region, the risk level and the speed limit at ``tool`` (3,), mm."""
-    p = np.asarray(tool, dtype=float)
+def nearest_region(regions: list[Region], p: ArrayLike) -> tuple[Region, float] | None:
+    """The region nearest ``p`` (3,) and its signed distance (mm); the first of equals; None without regions."""
+    p = np.asarray(p, dtype=float)
     if not regions:
-        return Clearance(float("inf"), None, "low", margins.max_speed_mm_s)
+        return None
     dists = [r.distance(p) for r in regions]
     i = int(np.argmin(dists))
-    d = dists[i]
+    return regions[i], dists[i]
+
+
+def clearance(regions: list[Region], tool: ArrayLike, margins: Margins) -> Clearance:
+    """Distance to the nearest region, the risk level and the speed limit at ``tool`` (3,), mm."""
+    found = nearest_region(regions, tool)
+    if found is None:
+        return Clearance(float("inf"), None, "low", margins.max_speed_mm_s)
+    region, d = found
     risk = "low" if d >= margins.enter_mm else ("medium" if d >= margins.exit_mm else "high")
     # Linear from zero at the exit margin to full speed at twice the enter margin.
     frac = np.clip((d - margins.exit_mm) / (2 * margins.enter_mm - margins.exit_mm), 0.0, 1.0)
-    return Clearance(float(d), regions[i].name, risk, float(frac * margins.max_speed_mm_s))
+    return Clearance(float(d), region.name, risk, float(frac * margins.max_speed_mm_s))
 
 
 def clip_motion(

@@ -20,6 +20,7 @@ or fresh again, the risk level changing, and every guard failure that moves the 
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections.abc import Callable
@@ -33,6 +34,8 @@ from calib_core.robot import HybridRobot
 from .audit import AuditLog
 from .regions import Clearance, Margins, Region, clearance
 from .table import REQUESTS, TABLE, Event, Mode
+
+log = logging.getLogger(__name__)
 
 HIGH_PRIORITY_ALARMS = frozenset({"estop", "consistency_fault", "calibration_invalidated", "guard_lost"})
 
@@ -64,6 +67,17 @@ class Alarm:
     time: float
     reason: str
     acknowledged: bool = False
+
+
+@dataclass(frozen=True)
+class Transition:
+    """A change of mode, as the transition listeners see it (supervisor clock, s)."""
+
+    previous: Mode
+    mode: Mode
+    event: Event
+    reason: str
+    time: float
 
 
 @dataclass(frozen=True)
@@ -107,6 +121,15 @@ class Supervisor:
         self._last_fresh: bool | None = None
         self._last_risk: str | None = None
         self._version = 0  # bumped by every change a guard depends on other than measurements
+        self._listeners: list[Callable[[Transition], None]] = []
+
+    def add_transition_listener(self, listener: Callable[[Transition], None]) -> None:
+        """Call ``listener(transition)`` on every change of mode, inside the event that makes it
+        (under the event lock, before the change is audited and the event returns): for what must
+        follow a mode at once, such as holding the robot on entering ``standby`` or ``fault``.
+        A listener must be quick and must not call the supervisor; one that raises is logged and
+        the others still run (the transition stands)."""
+        self._listeners.append(listener)
 
     # ------------------------------------------------------------------------ observations
     def observe_pose(self, T_camera_platform: np.ndarray | None, timestamp: float) -> None:
@@ -224,6 +247,11 @@ class Supervisor:
     def calibration(self) -> CalibrationInForce | None:
         return self._calibration
 
+    @property
+    def last_guards(self) -> dict:
+        """The guard values of the last evaluation (a tick's, at most one tick old), or ``{}``."""
+        return self._last_guards
+
     def status(self) -> dict:
         return {
             "mode": self._mode.value,
@@ -322,6 +350,12 @@ class Supervisor:
             if alarm:
                 priority = "high" if alarm in HIGH_PRIORITY_ALARMS else "medium"
                 self.alarms.append(Alarm(alarm, priority, now, why))
+            transition = Transition(before, after, event, why, now)
+            for listener in self._listeners:
+                try:
+                    listener(transition)
+                except Exception:  # the mode has changed whatever a listener does
+                    log.exception("transition listener %r failed on %s -> %s", listener, before, after)
         self.audit.append(
             time=datetime.fromtimestamp(self.wall_clock(), UTC).isoformat(),
             clock=now,

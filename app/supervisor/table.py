@@ -8,7 +8,9 @@ Modes are the contract's (§6). Every (mode, event) pair has exactly one :class:
 
 Safety-reducing rules (e-stop, takeover, leaving ``active`` or ``tele_surgical`` on a lost
 guard or handle) carry no guard: they are taken whatever else is true. Raising capability
-(``standby`` → ``active``, → ``tele_surgical``, → ``calibrating``) is guarded.
+(``standby`` → ``active``, → ``tele_surgical``, → ``calibrating``) is guarded. The table is
+written as :data:`ROWS`, one row per event with one rule per mode, and exported as JSON, dot and
+markdown (``docs/state-table.md``).
 """
 
 from __future__ import annotations
@@ -94,71 +96,120 @@ S, C, A, T, F = Mode.STANDBY, Mode.CALIBRATING, Mode.ACTIVE, Mode.TELE_SURGICAL,
 E = Event
 IN_FAULT = "the robot is in fault: only reset (after the cause is cleared) leaves it"
 HOLD = "the robot holds: "
+ESTOP = _t(F, alarm="estop", reason="emergency stop")
+TAKEOVER = _t(T, reason="surgeon takeover through the handles")
+TO_STANDBY = _t(S, reason="standby requested")
+TO_TELE = _t(T, guards=TELE_GUARDS, reason="tele-surgical operation")
+ACTIVE_RECHECK = {"guards": ACTIVE_GUARDS, "on_guard_failure": S, "alarm": "guard_lost"}
 
 
-def _build() -> dict[tuple[Mode, Event], Rule]:
-    t: dict[tuple[Mode, Event], Rule] = {}
-    guarded_stay = {"guards": ACTIVE_GUARDS, "on_guard_failure": S, "alarm": "guard_lost"}
-    for m in Mode:
-        # Safety-reducing, unconditional, from everywhere.
-        if m is F:
-            t[m, E.ESTOP] = _stay("already in fault (e-stop latched again)")
-            t[m, E.TAKEOVER] = _reject(IN_FAULT)
-            t[m, E.RESET] = _t(S, reason="fault cleared by reset")
-        else:
-            t[m, E.ESTOP] = _t(F, alarm="estop", reason="emergency stop")
-            t[m, E.TAKEOVER] = (
-                _stay("the surgeon already has the handles")
-                if m is T
-                else _t(T, reason="surgeon takeover through the handles")
-            )
-            t[m, E.RESET] = _reject(f"nothing to reset: the mode is {m}")
-        # While active, every tick and risk change re-checks all guards; elsewhere they only record.
-        t[m, E.TICK] = _stay("guards re-checked", **guarded_stay) if m is A else _stay()
-        t[m, E.RISK_CHANGED] = _stay("risk level re-checked", **guarded_stay) if m is A else _stay()
-        t[m, E.ALARM_ACKNOWLEDGED] = _stay("alarm acknowledged")
-        t[m, E.TRACKING_FRESH] = _stay("tracking is fresh")
-        t[m, E.CALIBRATION_ACTIVATED] = _stay("calibration in force updated")
-    # Requests.
-    for m in Mode:
-        if m is F:
-            for ev in REQUESTS.values():
-                t[m, ev] = _reject(IN_FAULT)
-            continue
-        t[m, E.REQUEST_STANDBY] = _stay("already in standby") if m is S else _t(S, reason="standby requested")
-    t[S, E.REQUEST_CALIBRATING] = _t(C, guards=CALIBRATING_GUARDS, reason="calibration procedure started")
-    t[C, E.REQUEST_CALIBRATING] = _stay("already calibrating")
-    t[A, E.REQUEST_CALIBRATING] = _reject("stop the operation first: request standby, then calibrating")
-    t[T, E.REQUEST_CALIBRATING] = _reject("the surgeon has the robot: release the handles and request standby first")
-    t[S, E.REQUEST_ACTIVE] = _t(A, guards=ACTIVE_GUARDS, reason="active operation started")
-    t[C, E.REQUEST_ACTIVE] = _reject("finish the calibration first: activate a result and request standby")
-    t[A, E.REQUEST_ACTIVE] = _stay("already active")
-    t[T, E.REQUEST_ACTIVE] = _t(A, guards=ACTIVE_GUARDS, reason="the surgeon hands control back to active operation")
-    for m in (S, C, A):
-        t[m, E.REQUEST_TELE_SURGICAL] = _t(T, guards=TELE_GUARDS, reason="tele-surgical operation")
-    t[T, E.REQUEST_TELE_SURGICAL] = _stay("already tele-surgical")
-    # Losing the surgeon: tele-surgical holds in standby with an alarm.
-    for ev, why in (
-        (E.HANDLES_RELEASED, "the handles were released"),
-        (E.HEARTBEAT_LOST, "the handles' heartbeat was lost"),
-    ):
-        for m in Mode:
-            t[m, ev] = _t(S, alarm=ev.value, reason=HOLD + why) if m is T else _stay(why)
-    # Losing a guard of active: standby with an alarm; elsewhere recorded.
-    for ev, why in (
-        (E.TRACKING_STALE, "the tracked platform pose is stale"),
-        (E.CALIBRATION_INVALIDATED, "the calibration in force was invalidated"),
-        (E.CONSISTENCY_FAULT, "camera and kinematics disagree"),
-    ):
-        for m in Mode:
-            t[m, ev] = _t(S, alarm=ev.value, reason=HOLD + why) if m is A else _stay(why)
-    # During calibration the robot moves by itself too: stale tracking stops it.
-    t[C, E.TRACKING_STALE] = _t(S, alarm="tracking_stale", reason=HOLD + "the tracked platform pose is stale")
-    return t
+def _nothing_to_reset(m: Mode) -> Rule:
+    return _reject(f"nothing to reset: the mode is {m}")
 
 
-TABLE: dict[tuple[Mode, Event], Rule] = _build()
-assert len(TABLE) == len(Mode) * len(Event), "the state table must be complete"
+#: One row per (event, mode): read across a row for what an event does in every mode. No row is
+#: written twice; the completeness assertion below checks that none is missing.
+ROWS: dict[Event, dict[Mode, Rule]] = {
+    E.REQUEST_STANDBY: {
+        S: _stay("already in standby"),
+        C: TO_STANDBY,
+        A: TO_STANDBY,
+        T: TO_STANDBY,
+        F: _reject(IN_FAULT),
+    },
+    E.REQUEST_CALIBRATING: {
+        S: _t(C, guards=CALIBRATING_GUARDS, reason="calibration procedure started"),
+        C: _stay("already calibrating"),
+        A: _reject("stop the operation first: request standby, then calibrating"),
+        T: _reject("the surgeon has the robot: release the handles and request standby first"),
+        F: _reject(IN_FAULT),
+    },
+    E.REQUEST_ACTIVE: {
+        S: _t(A, guards=ACTIVE_GUARDS, reason="active operation started"),
+        C: _reject("finish the calibration first: activate a result and request standby"),
+        A: _stay("already active"),
+        T: _t(A, guards=ACTIVE_GUARDS, reason="the surgeon hands control back to active operation"),
+        F: _reject(IN_FAULT),
+    },
+    E.REQUEST_TELE_SURGICAL: {
+        S: TO_TELE,
+        C: TO_TELE,
+        A: TO_TELE,
+        T: _stay("already tele-surgical"),
+        F: _reject(IN_FAULT),
+    },
+    # Safety-reducing, unconditional, from everywhere.
+    E.ESTOP: {S: ESTOP, C: ESTOP, A: ESTOP, T: ESTOP, F: _stay("already in fault (e-stop latched again)")},
+    E.TAKEOVER: {
+        S: TAKEOVER,
+        C: TAKEOVER,
+        A: TAKEOVER,
+        T: _stay("the surgeon already has the handles"),
+        F: _reject(IN_FAULT),
+    },
+    # Losing the surgeon: tele-surgical holds in standby with an alarm; elsewhere recorded.
+    E.HANDLES_RELEASED: {
+        S: _stay("the handles were released"),
+        C: _stay("the handles were released"),
+        A: _stay("the handles were released"),
+        T: _t(S, alarm="handles_released", reason=HOLD + "the handles were released"),
+        F: _stay("the handles were released"),
+    },
+    E.HEARTBEAT_LOST: {
+        S: _stay("the handles' heartbeat was lost"),
+        C: _stay("the handles' heartbeat was lost"),
+        A: _stay("the handles' heartbeat was lost"),
+        T: _t(S, alarm="heartbeat_lost", reason=HOLD + "the handles' heartbeat was lost"),
+        F: _stay("the handles' heartbeat was lost"),
+    },
+    # Losing a guard of active: standby with an alarm. During calibration the robot moves by
+    # itself too: stale tracking stops it.
+    E.TRACKING_STALE: {
+        S: _stay("the tracked platform pose is stale"),
+        C: _t(S, alarm="tracking_stale", reason=HOLD + "the tracked platform pose is stale"),
+        A: _t(S, alarm="tracking_stale", reason=HOLD + "the tracked platform pose is stale"),
+        T: _stay("the tracked platform pose is stale"),
+        F: _stay("the tracked platform pose is stale"),
+    },
+    E.TRACKING_FRESH: {m: _stay("tracking is fresh") for m in (S, C, A, T, F)},
+    # While active, every tick and risk change re-checks all guards; elsewhere they only record.
+    E.RISK_CHANGED: {
+        S: _stay(),
+        C: _stay(),
+        A: _stay("risk level re-checked", **ACTIVE_RECHECK),
+        T: _stay(),
+        F: _stay(),
+    },
+    E.CALIBRATION_ACTIVATED: {m: _stay("calibration in force updated") for m in (S, C, A, T, F)},
+    E.CALIBRATION_INVALIDATED: {
+        S: _stay("the calibration in force was invalidated"),
+        C: _stay("the calibration in force was invalidated"),
+        A: _t(S, alarm="calibration_invalidated", reason=HOLD + "the calibration in force was invalidated"),
+        T: _stay("the calibration in force was invalidated"),
+        F: _stay("the calibration in force was invalidated"),
+    },
+    E.CONSISTENCY_FAULT: {
+        S: _stay("camera and kinematics disagree"),
+        C: _stay("camera and kinematics disagree"),
+        A: _t(S, alarm="consistency_fault", reason=HOLD + "camera and kinematics disagree"),
+        T: _stay("camera and kinematics disagree"),
+        F: _stay("camera and kinematics disagree"),
+    },
+    E.ALARM_ACKNOWLEDGED: {m: _stay("alarm acknowledged") for m in (S, C, A, T, F)},
+    E.RESET: {
+        S: _nothing_to_reset(S),
+        C: _nothing_to_reset(C),
+        A: _nothing_to_reset(A),
+        T: _nothing_to_reset(T),
+        F: _t(S, reason="fault cleared by reset"),
+    },
+    E.TICK: {S: _stay(), C: _stay(), A: _stay("guards re-checked", **ACTIVE_RECHECK), T: _stay(), F: _stay()},
+}
+
+TABLE: dict[tuple[Mode, Event], Rule] = {(m, e): rule for e, row in ROWS.items() for m, rule in row.items()}
+assert set(ROWS) == set(Event) and all(set(row) == set(Mode) for row in ROWS.values()), (
+    "the state table must have one rule for every (mode, event)"
+)
 
 
 def table_json() -> dict:
@@ -171,6 +222,37 @@ def table_json() -> dict:
         d["guards"] = list(r.guards)
         rows.append({"mode": m.value, "event": e.value, **d})
     return {"modes": [m.value for m in Mode], "events": [e.value for e in Event], "rules": rows}
+
+
+def _rule_text(r: Rule) -> str:
+    if r.kind == "reject":
+        return f"refused: {r.reason}"
+    text = f"→ {r.target.value}" if r.kind == "transition" else "stays"
+    if r.guards:
+        text += f" if {' and '.join(r.guards)}"
+    if r.on_guard_failure is not None:
+        text += f", else → {r.on_guard_failure.value}"
+    if r.alarm:
+        text += f" (alarm {r.alarm})"
+    return text
+
+
+def table_markdown() -> str:
+    """The table as markdown (``docs/state-table.md``, kept equal to this by a test): one row per
+    event, one column per mode; regenerate with ``python -m app.supervisor``."""
+    lines = [
+        "# The robot-mode state table",
+        "",
+        "Generated from `app/supervisor/table.py` (`python -m app.supervisor > docs/state-table.md`);",
+        "a test keeps the two equal. A guarded rule is taken only if every named guard holds; a stay",
+        "with an *else* leaves the mode when a guard fails. Every event, taken or refused, is audited.",
+        "",
+        "| event | " + " | ".join(m.value for m in Mode) + " |",
+        "|---|" + "---|" * len(Mode),
+    ]
+    for e, row in ROWS.items():
+        lines.append(f"| `{e.value}` | " + " | ".join(_rule_text(row[m]) for m in Mode) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def table_dot() -> str:

@@ -116,7 +116,7 @@ def build_problem(ms: MeasurementSet, *, prior: tuple[Array, Array] | None = Non
     q_s = np.stack([p.q_serial for p in ms.poses])
     q_p = np.stack([p.q_parallel for p in ms.poses])
     G = robot.serial.forward_kinematics(q_s)
-    P_platform = robot.parallel.forward_kinematics(q_p)
+    P_platform = robot.parallel.platform_position(q_p)
     X = robot.pattern
     n = len(ms.poses)
 

@@ -227,7 +227,7 @@ def test_takeover_shows_the_handles_and_release_hides_them(live_service, page, e
 def test_reopen_exclude_resolve_and_export(live_service, page, expect, measurements_validator):
     """A session made elsewhere (12 simulated poses over REST) is reopened in the page, a pose is
     excluded, the session re-solved without it, and the measurement file exported without it."""
-    from calib_core.robot import default_robot, default_robot_description
+    from calib_core.formats import default_robot, default_robot_description
     from calib_core.simulate import simulate
 
     data = simulate(default_robot(), default_robot_description(), SimulationConfig(n_poses=12, seed=8))

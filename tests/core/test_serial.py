@@ -7,7 +7,7 @@ import pytest
 
 from calib_core import se3
 from calib_core.errors import ReachError
-from calib_core.robot import default_robot
+from calib_core.formats import default_robot
 from calib_core.serial import Joint, SerialArm
 
 # Standard DH table of the SCORBOT-ER 4u (mm, rad), theta_i = q_i, no offsets.

@@ -10,7 +10,7 @@ import pytest
 from scipy.optimize import least_squares
 
 from calib_core.errors import ReachError
-from calib_core.robot import default_robot
+from calib_core.formats import default_robot
 from calib_core.triglide import Triglide
 
 
@@ -59,7 +59,7 @@ def _both_assemblies(tri: Triglide, p: np.ndarray) -> tuple[np.ndarray, np.ndarr
 def test_fk_closes_the_limbs(tri):
     rng = np.random.default_rng(30)
     p = np.concatenate([rng.uniform(*tri.stroke, size=(200, 3)), _stroke_grid(tri)])
-    P = tri.forward_kinematics(p)  # batched
+    P = tri.platform_position(p)  # batched
     assert P.shape == (len(p), 3)
     for pi, Pi in zip(p, P, strict=True):
         # |P + b_i − s_i| = L_i = 110 mm to rounding (~1e-13 mm); 1e-9 mm leaves a wide margin.
@@ -69,7 +69,7 @@ def test_fk_closes_the_limbs(tri):
 def test_ik_of_fk_is_identity(tri):
     rng = np.random.default_rng(31)
     p = np.concatenate([rng.uniform(*tri.stroke, size=(200, 3)), _stroke_grid(tri)])
-    P = tri.forward_kinematics(p)
+    P = tri.platform_position(p)
     back = np.stack([tri.inverse_kinematics(Pi) for Pi in P])
     # The Jacobian's condition number is ≤ ~7 over the stroke, so ~1e-13 mm of rounding in P maps
     # to ≲ 1e-12 mm in p; 1e-9 mm is a safe bound.
@@ -91,15 +91,15 @@ def test_fk_of_ik_is_identity(tri):
         assert np.all((p >= lo - 1e-9) & (p <= hi + 1e-9))
         assert np.abs(_limb_residuals(tri, p, Pi)).max() < 1e-9  # rounding of 110 mm lengths
         # See test_ik_of_fk_is_identity for the tolerance.
-        np.testing.assert_allclose(tri.forward_kinematics(p), Pi, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(tri.platform_position(p), Pi, rtol=0, atol=1e-9)
     assert hits >= 100  # the box overlaps the workspace substantially
 
 
 def test_transform_is_pure_translation_to_fk(tri):
     p = np.array([[10.0, 20.0, 30.0], [60.0, 0.0, 45.0]])
-    T = tri.transform(p)
+    T = tri.forward_kinematics(p)
     np.testing.assert_array_equal(T[:, :3, :3], np.broadcast_to(np.eye(3), (2, 3, 3)))
-    np.testing.assert_array_equal(T[:, :3, 3], tri.forward_kinematics(p))
+    np.testing.assert_array_equal(T[:, :3, 3], tri.platform_position(p))
     np.testing.assert_array_equal(T[:, 3], [[0, 0, 0, 1], [0, 0, 0, 1]])
 
 
@@ -112,10 +112,10 @@ def test_branch_plus_z_is_the_upper_intersection(tri):
         hi, lo = _both_assemblies(tri, p)
         # least_squares polishes to ~1e-13 mm residual; the solutions are well separated (≥ 100 mm)
         # and the intersection is transversal, so 1e-8 mm is a generous agreement bound.
-        np.testing.assert_allclose(tri.forward_kinematics(p), hi, rtol=0, atol=1e-8)
-        np.testing.assert_allclose(tri_minus.forward_kinematics(p), lo, rtol=0, atol=1e-8)
-        assert np.abs(_limb_residuals(tri, p, tri.forward_kinematics(p))).max() < 1e-9
-        assert np.abs(_limb_residuals(tri, p, tri_minus.forward_kinematics(p))).max() < 1e-9
+        np.testing.assert_allclose(tri.platform_position(p), hi, rtol=0, atol=1e-8)
+        np.testing.assert_allclose(tri_minus.platform_position(p), lo, rtol=0, atol=1e-8)
+        assert np.abs(_limb_residuals(tri, p, tri.platform_position(p))).max() < 1e-9
+        assert np.abs(_limb_residuals(tri, p, tri_minus.platform_position(p))).max() < 1e-9
 
 
 def test_branch_minus_z_ik_gives_a_valid_inverse(tri):
@@ -125,13 +125,13 @@ def test_branch_minus_z_ik_gives_a_valid_inverse(tri):
     tri_minus = dataclasses.replace(tri, branch="-z")
     rng = np.random.default_rng(34)
     p = np.concatenate([rng.uniform(*tri.stroke, size=(50, 3)), _stroke_grid(tri, 2)])
-    P = tri_minus.forward_kinematics(p)
-    assert np.all(P[:, 2] < tri.forward_kinematics(p)[:, 2])
+    P = tri_minus.platform_position(p)
+    assert np.all(P[:, 2] < tri.platform_position(p)[:, 2])
     for Pi in P:
         q = tri_minus.inverse_kinematics(Pi)
         assert np.abs(_limb_residuals(tri, q, Pi)).max() < 1e-9  # rounding of 110 mm lengths
         # Well conditioned away from the double root: rounding-level agreement.
-        np.testing.assert_allclose(tri_minus.forward_kinematics(q), Pi, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(tri_minus.platform_position(q), Pi, rtol=0, atol=1e-9)
 
 
 # ------------------------------------------------------------------------------ Jacobian
@@ -145,7 +145,7 @@ def test_jacobian_matches_finite_differences(tri):
         for i in range(3):
             e = np.zeros(3)
             e[i] = h
-            N[:, i] = (tri.forward_kinematics(p + e) - tri.forward_kinematics(p - e)) / (2 * h)
+            N[:, i] = (tri.platform_position(p + e) - tri.platform_position(p - e)) / (2 * h)
         # Central difference, h = 1e-5 mm: rounding ε·|P|/h ~ 1e-16·150/1e-5 ~ 1e-9, truncation
         # h²·|P'''| with curvature scale ~1/L ~ 1e-2/mm² → ~1e-12; J entries are O(1).
         np.testing.assert_allclose(J, N, rtol=0, atol=1e-7)
@@ -158,7 +158,7 @@ def test_jacobian_matches_finite_differences(tri):
 )
 def test_fk_off_stroke_raises(tri, p, index):
     with pytest.raises(ReachError) as info:
-        tri.forward_kinematics(p)
+        tri.platform_position(p)
     msg = str(info.value)
     assert "stroke" in msg
     assert f"q_parallel[{index}]" in msg
@@ -167,7 +167,7 @@ def test_fk_off_stroke_raises(tri, p, index):
 def test_stroke_ends_are_accepted(tri):
     lo, hi = tri.stroke
     tri.check_stroke([lo, hi, lo])
-    tri.forward_kinematics(_stroke_grid(tri, 2))
+    tri.platform_position(_stroke_grid(tri, 2))
 
 
 def test_fk_cannot_assemble_raises(tri):
@@ -175,7 +175,7 @@ def test_fk_cannot_assemble_raises(tri):
     # offset) to a common point.
     short = dataclasses.replace(tri, limb_lengths=np.array([30.0, 30.0, 30.0]))
     with pytest.raises(ReachError) as info:
-        short.forward_kinematics([10.0, 20.0, 30.0])
+        short.platform_position([10.0, 20.0, 30.0])
     msg = str(info.value)
     # Not a stroke or reach problem of one value: the message says the mechanism cannot close,
     # and where.
@@ -192,7 +192,7 @@ def test_ik_needing_slider_off_stroke_raises(tri):
     # Reachable by the limbs, but only with a slider beyond the stroke: the platform position of
     # p = (70, 30, 30) on a triglide with a longer stroke.
     longer = dataclasses.replace(tri, stroke=(-100.0, 200.0))
-    P = longer.forward_kinematics([70.0, 30.0, 30.0])
+    P = longer.platform_position([70.0, 30.0, 30.0])
     np.testing.assert_allclose(longer.inverse_kinematics(P), [70.0, 30.0, 30.0], atol=1e-9)
     with pytest.raises(ReachError) as info:
         tri.inverse_kinematics(P)

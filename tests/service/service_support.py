@@ -22,7 +22,7 @@ from app.auth import ROLES, create_token
 from app.db import open_database
 from app.main import create_app
 from app.settings import Settings
-from calib_core.robot import default_robot, default_robot_description
+from calib_core.formats import default_robot, default_robot_description
 from calib_core.simulate import SimulationConfig, simulate
 
 API = "/api/v1"

@@ -16,13 +16,11 @@ import pytest
 from service_support import simulated_poses, wait_for
 
 from app.auth import PERMISSIONS, ROLES
-from app.runtime import error_mm_of
 from app.supervisor import TABLE, Event, Mode
 from app.supervisor.regions import Mesh, icosphere
 from app.supervisor.supervisor import SupervisorConfig
 from app.supervisor.table import REQUESTS
-from calib_core.formats import parse_measurements
-from calib_core.robot import default_robot, default_robot_description
+from calib_core.formats import default_robot, default_robot_description, mean_position_error_mm, parse_measurements
 from calib_core.simulate import SimulationConfig
 
 pytestmark = pytest.mark.usefixtures("restore")
@@ -307,7 +305,7 @@ def test_calibration_session_lifecycle(service, measurements_validator, result_v
     assert r.status_code == 200, r.text
     act = r.json()
     assert act["result_id"] == result["result_id"]
-    assert act["error_mm"] == pytest.approx(error_mm_of(result))
+    assert act["error_mm"] == pytest.approx(mean_position_error_mm(result))
     assert act["error_mm"] <= service.settings.calibration_max_error_mm
     assert _iso(act["activated_at"]) <= datetime.now(UTC)
     in_force = service.get("/robot").json()["calibration_in_force"]

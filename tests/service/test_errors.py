@@ -15,12 +15,10 @@ import pytest
 from service_support import API, running_service, simulated_poses
 
 from app.api import schemas
-from app.runtime import error_mm_of
 from app.supervisor import TABLE, Event, Mode
 from app.supervisor.table import IN_FAULT
 from calib_core.errors import InputError
-from calib_core.formats import MIN_POSES, as_array
-from calib_core.robot import default_robot
+from calib_core.formats import MIN_POSES, as_array, default_robot, mean_position_error_mm
 
 pytestmark = pytest.mark.usefixtures("restore")
 
@@ -170,7 +168,7 @@ def test_409_activate_a_result_over_the_error_limit(service):
     noisy = service.new_session(simulated_poses(30, seed=2, lateral_mm=3.0, depth_mm=9.0))
     r = service.post(f"/calibrations/{noisy}/solve", role="technician")
     assert r.status_code == 200, r.text
-    err, limit = error_mm_of(r.json()), service.settings.calibration_max_error_mm
+    err, limit = mean_position_error_mm(r.json()), service.settings.calibration_max_error_mm
     assert err > limit, "the noisy data set must exceed the limit for this test"
     r = service.post(f"/calibrations/{noisy}/activate", role="technician")
     assert r.status_code == 409
@@ -363,7 +361,7 @@ def test_413_for_a_body_over_the_limit(small):
     sid = small.new_session()
     r = small.post(f"/calibrations/{sid}/poses", json=pose)
     assert r.status_code == 413
-    assert r.json() == {"detail": f"request body over the limit of {LIMIT} bytes"}
+    assert r.json() == {"detail": f"request body over the limit of {LIMIT} bytes", "code": "body_too_large"}
     assert small.get(f"/calibrations/{sid}").json()["pose_count"] == 0
     # Under the limit: accepted.
     brief = {"q_serial": pose["q_serial"], "q_parallel": pose["q_parallel"], "T_camera_platform": np.eye(4).tolist()}
@@ -379,4 +377,4 @@ def test_413_for_a_streamed_body_over_the_limit(small):
 
     r = small.client.post(API + "/mode", headers=small.auth("surgeon") | JSON, content=chunks())
     assert r.status_code == 413, f"{r.status_code} {r.text}"
-    assert r.json() == {"detail": f"request body over the limit of {LIMIT} bytes"}
+    assert r.json() == {"detail": f"request body over the limit of {LIMIT} bytes", "code": "body_too_large"}

@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pytest
 
-from calib_core.robot import default_robot
+from calib_core.formats import default_robot
 from calib_core.simulate import SimulationConfig
 
 CAPTURES = 30

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from service_support import API, simulated_poses
 
-from calib_core.robot import default_robot
+from calib_core.formats import default_robot
 
 pytestmark = pytest.mark.usefixtures("restore")
 ROBOT = default_robot()
@@ -196,8 +196,10 @@ def test_a_hold_during_the_capture_planning_never_moves_the_robot(fresh_service,
     svc = fresh_service
     sid = svc.new_session()
     assert svc.post("/mode", role="surgeon", json={"target": "calibrating"}).status_code == 200
-    cal, rt = svc.app.state.calibrations, svc.app.state.runtime
-    plan = cal.next_pose
+    import app.services.planning
+
+    rt = svc.app.state.runtime
+    plan = app.services.planning.next_pose
 
     def plan_then_estop(*args, **kw):
         out = plan(*args, **kw)
@@ -208,7 +210,7 @@ def test_a_hold_during_the_capture_planning_never_moves_the_robot(fresh_service,
             assert rt.supervisor.request("calibrating", actor="test").accepted
         return out
 
-    monkeypatch.setattr(cal, "next_pose", plan_then_estop)
+    monkeypatch.setattr(app.services.planning, "next_pose", plan_then_estop)
     q0 = svc.get("/robot").json()["q_serial"]
     r = svc.post(f"/calibrations/{sid}/capture", role="technician")
     assert r.status_code == 409 and "interrupted" in r.json()["detail"]
@@ -221,11 +223,11 @@ def test_a_hold_during_the_capture_planning_never_moves_the_robot(fresh_service,
 def test_a_quick_estimate_is_solved_once_for_the_same_poses(service, monkeypatch):
     """Inspection, a pose's corners and observability all ask for the estimate; without a result
     the poses are solved once (until they change), not per request."""
-    import app.calibration
+    import app.services.sessions
 
     solves = []
-    real = app.calibration.calibrate
-    monkeypatch.setattr(app.calibration, "calibrate", lambda *a, **k: solves.append(1) or real(*a, **k))
+    real = app.services.sessions.calibrate
+    monkeypatch.setattr(app.services.sessions, "calibrate", lambda *a, **k: solves.append(1) or real(*a, **k))
     poses = simulated_poses(9, seed=11)
     sid = service.new_session(poses[:8])
     first = service.get(f"/calibrations/{sid}/inspection").json()

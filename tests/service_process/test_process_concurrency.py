@@ -24,7 +24,7 @@ from process_support import audit_entries, auth, create_token
 
 from app.supervisor import Supervisor, SupervisorConfig
 from app.supervisor.table import Mode
-from calib_core.robot import default_robot, default_robot_description
+from calib_core.formats import default_robot, default_robot_description
 from calib_core.simulate import SimulationConfig, simulate
 
 THREADS = 8

@@ -27,8 +27,7 @@ import pytest
 from process_support import audit_entries, auth, create_token, wait_until
 
 from app.api.schemas import PoseIn
-from calib_core.formats import parse_measurements
-from calib_core.robot import default_robot, default_robot_description
+from calib_core.formats import default_robot, default_robot_description, parse_measurements
 from calib_core.simulate import SimulationConfig, simulate
 
 N_CAL = 30  # poses of the calibration that is put in force

@@ -25,8 +25,8 @@ from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 
 from app.supervisor import Box, Capsule, Margins, Mesh, Sphere, clearance, clip_motion
-from app.supervisor.regions import icosphere
-from calib_core.se3 import exp_so3
+from app.supervisor.regions import closest_points_on_triangles, icosphere
+from calib_core.se3 import exp_se3, exp_so3
 
 SETTINGS = settings(max_examples=60, deadline=None)
 coord = st.floats(-60.0, 60.0, allow_nan=False)
@@ -307,6 +307,61 @@ def test_clearance_picks_the_nearest_region_by_name():
 def test_margins_need_a_hysteresis_gap(enter, exit_):
     with pytest.raises(ValueError, match="exit < enter"):
         Margins(enter_mm=enter, exit_mm=exit_)
+
+
+# ============================================================================= nearest points
+NEAREST_REGIONS = [
+    Sphere(np.array([10.0, -20.0, 900.0]), 40.0, "sphere"),
+    Box(
+        np.array([0.0, 50.0, 950.0]),
+        np.array([30.0, 10.0, 20.0]),
+        exp_se3(np.r_[0, 0, 0, 0.3, -0.5, 0.9])[:3, :3],
+        "box",
+    ),
+    Capsule(np.array([-40.0, 0.0, 900.0]), np.array([40.0, 30.0, 1000.0]), 15.0, "capsule"),
+    icosphere(np.array([0.0, 0.0, 1000.0]), 50.0, 2, "ico320"),
+    cube_mesh([5.0, 5.0, 950.0], 25.0),
+]
+TOL_NEAREST_MM = 1e-9  # the same quantity two ways in float64 on values of ~1000 mm
+
+
+@pytest.mark.parametrize("region", NEAREST_REGIONS, ids=lambda r: r.name)
+def test_nearest_point_is_at_the_regions_distance_and_on_its_surface(region):
+    rng = np.random.default_rng(3)
+    if isinstance(region, Mesh):
+        centre = region.vertices.mean(axis=0)
+    elif isinstance(region, Capsule):
+        centre = 0.5 * (region.a + region.b)
+    else:
+        centre = region.centre
+    # Points near and far, inside and outside the region.
+    points = centre + rng.normal(0, 1, (200, 3)) * rng.choice([5.0, 20.0, 60.0, 200.0], (200, 1))
+    inside = 0
+    for p in points:
+        d = region.distance(p)
+        inside += d < 0
+        q = region.nearest_point(p)
+        assert np.linalg.norm(p - q) == pytest.approx(abs(d), abs=TOL_NEAREST_MM)
+        assert region.distance(q) == pytest.approx(0.0, abs=TOL_NEAREST_MM)
+    assert 10 < inside < 190, "the sample covers both sides of the surface"
+
+
+def test_nearest_point_at_a_degenerate_spot_is_still_on_the_surface():
+    s = NEAREST_REGIONS[0]
+    assert s.distance(s.nearest_point(s.centre)) == pytest.approx(0.0, abs=TOL_NEAREST_MM)
+    c = NEAREST_REGIONS[2]
+    assert c.distance(c.nearest_point(0.5 * (c.a + c.b))) == pytest.approx(0.0, abs=TOL_NEAREST_MM)
+
+
+def test_closest_points_on_triangles_agree_with_trimesh():
+    """Ericson's closest points against an independent implementation (trimesh's)."""
+    import trimesh
+
+    rng = np.random.default_rng(4)
+    tri = rng.normal(0, 30, (500, 3, 3))
+    for p in rng.normal(0, 40, (20, 3)):
+        reference = trimesh.triangles.closest_point(tri, np.tile(p, (len(tri), 1)))
+        np.testing.assert_allclose(closest_points_on_triangles(p, tri), reference, rtol=0, atol=1e-9)
 
 
 # ============================================================================= clip_motion

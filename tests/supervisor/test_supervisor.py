@@ -26,7 +26,7 @@ import pytest
 from app.supervisor import CalibrationInForce, Margins, Sphere, Supervisor, SupervisorConfig
 from app.supervisor.supervisor import HIGH_PRIORITY_ALARMS, Alarm
 from app.supervisor.table import ACTIVE_GUARDS, TABLE, Event, Mode
-from calib_core.robot import default_robot
+from calib_core.formats import default_robot
 from calib_core.se3 import exp_se3
 from calib_core.simulate import TABLE1_IDENTIFIED_XI_A, TABLE1_IDENTIFIED_XI_B
 
@@ -757,3 +757,37 @@ def test_the_audit_time_is_the_wall_clock_iso_8601():
     e = rig.sup.audit.entries()[-1]
     assert datetime.fromisoformat(e["time"]).timestamp() == pytest.approx(WALL0 + 2.5)
     assert e["clock"] == pytest.approx(T0 + 2.5)
+
+
+# ========================================================================= transition listeners
+def test_transition_listeners_see_every_change_of_mode_before_it_is_audited():
+    """What must follow a mode at once (holding the robot on standby and fault) hangs on these."""
+    rig = Rig()
+    seen: list[tuple] = []
+    rig.sup.add_transition_listener(lambda t: seen.append((t.previous, t.mode, t.event, len(rig.sup.audit))))
+    rig.enter(Mode.ACTIVE)
+    rig.sup.request("active")  # a stay: no transition
+    rig.sup.estop(actor="nurse")
+    rig.sup.reset()
+    assert [s[:3] for s in seen] == [
+        (Mode.STANDBY, Mode.ACTIVE, Event.REQUEST_ACTIVE),
+        (Mode.ACTIVE, Mode.FAULT, Event.ESTOP),
+        (Mode.FAULT, Mode.STANDBY, Event.RESET),
+    ]
+    audited = [e["event"] for e in rig.sup.audit.entries()]
+    for _, _, event, n_before in seen:  # called inside the event, before its entry was appended
+        assert audited[n_before] == event.value
+
+
+def test_a_failing_listener_neither_blocks_the_transition_nor_the_others(caplog):
+    rig = Rig()
+    calls = []
+
+    def broken(_t):
+        raise RuntimeError("listener bug")
+
+    rig.sup.add_transition_listener(broken)
+    rig.sup.add_transition_listener(lambda t: calls.append(t.mode))
+    out = rig.sup.estop()
+    assert out.accepted and rig.sup.mode is Mode.FAULT and calls == [Mode.FAULT]
+    assert any("listener" in r.getMessage() and r.exc_info for r in caplog.records)

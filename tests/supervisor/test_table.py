@@ -266,3 +266,14 @@ def test_every_pair_with_guards_true_and_false(mode, event):
         assert e["reason"] == out.reason
         for name, value in intended.items():
             assert e["guards"][name] is value, (where, name)
+
+
+def test_the_documented_table_is_the_table():
+    """``docs/state-table.md`` is generated from the table (``python -m app.supervisor``):
+    a change to the rules must regenerate the document that reviewers and users read."""
+    from pathlib import Path
+
+    from app.supervisor.table import table_markdown
+
+    doc = Path(__file__).resolve().parents[2] / "docs" / "state-table.md"
+    assert doc.read_text() == table_markdown(), "regenerate: python -m app.supervisor > docs/state-table.md"

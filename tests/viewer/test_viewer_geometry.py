@@ -10,16 +10,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.supervisor.regions import Box, Capsule, Mesh, Sphere, _point_triangle_distance2, icosphere
-from app.viewer import (
+from app.supervisor.regions import Box, Capsule, Mesh, Sphere, icosphere
+from app.viewer.geometry import (
     MM,
     RESIDUAL_STOPS,
     arm_points,
     capsule_mesh,
-    closest_points_on_triangles,
     initial_view,
     mode_html,
-    nearest_point,
     polyline_segments,
     region_drawing,
     residual_colors,
@@ -41,7 +39,7 @@ def _slider_values(robot, n: int, seed: int = 0) -> np.ndarray:
     while len(out) < n:
         p = rng.uniform(lo, hi, 3)
         try:
-            robot.parallel.forward_kinematics(p)
+            robot.parallel.platform_position(p)
         except Exception:
             continue
         out.append(p)
@@ -53,7 +51,7 @@ def test_triglide_drawing_agrees_with_the_triglide_kinematics(robot):
     tri = robot.parallel
     for p in _slider_values(robot, 20):
         d = triglide_drawing(tri, p)
-        np.testing.assert_allclose(d.platform_origin, tri.forward_kinematics(p), atol=TOL_MM)
+        np.testing.assert_allclose(d.platform_origin, tri.platform_position(p), atol=TOL_MM)
         # Every limb has its length: slider to platform joint closes the chain.
         np.testing.assert_allclose(np.linalg.norm(d.limbs[:, 1] - d.limbs[:, 0], axis=1), tri.limb_lengths, atol=1e-9)
         np.testing.assert_allclose(d.limbs[:, 0], d.sliders, atol=0)
@@ -153,43 +151,6 @@ REGIONS = [
     icosphere(np.array([0.0, 0.0, 1000.0]), 50.0, 2, "ico320"),
     _cube(np.array([5.0, 5.0, 950.0]), 25.0),
 ]
-
-
-@pytest.mark.parametrize("region", REGIONS, ids=lambda r: r.name)
-def test_nearest_point_is_at_the_regions_distance_and_on_its_surface(region):
-    rng = np.random.default_rng(3)
-    if isinstance(region, Mesh):
-        centre = region.vertices.mean(axis=0)
-    elif isinstance(region, Capsule):
-        centre = 0.5 * (region.a + region.b)
-    else:
-        centre = region.centre
-    # Points near and far, inside and outside the region.
-    points = centre + rng.normal(0, 1, (200, 3)) * rng.choice([5.0, 20.0, 60.0, 200.0], (200, 1))
-    inside = 0
-    for p in points:
-        d = region.distance(p)
-        inside += d < 0
-        q = nearest_point(region, p)
-        assert np.linalg.norm(p - q) == pytest.approx(abs(d), abs=TOL_MM)
-        assert region.distance(q) == pytest.approx(0.0, abs=TOL_MM)
-    assert 10 < inside < 190, "the sample covers both sides of the surface"
-
-
-def test_nearest_point_at_a_degenerate_spot_is_still_on_the_surface():
-    s = REGIONS[0]
-    assert s.distance(nearest_point(s, s.centre)) == pytest.approx(0.0, abs=TOL_MM)
-    c = REGIONS[2]
-    assert c.distance(nearest_point(c, 0.5 * (c.a + c.b))) == pytest.approx(0.0, abs=TOL_MM)
-
-
-def test_closest_points_on_triangles_agree_with_the_supervisors_distances():
-    """An independent formulation (plane projection, else edges) against the supervisor's Ericson."""
-    rng = np.random.default_rng(4)
-    tri = rng.normal(0, 30, (500, 3, 3))
-    for p in rng.normal(0, 40, (20, 3)):
-        ours = np.sum((closest_points_on_triangles(p, tri) - p) ** 2, axis=1)
-        np.testing.assert_allclose(ours, _point_triangle_distance2(p, tri), rtol=1e-9, atol=1e-9)
 
 
 def test_capsule_mesh_is_the_capsules_closed_outward_surface():

@@ -22,7 +22,8 @@ from fastapi.testclient import TestClient
 from app.main import create_app
 from app.settings import Settings
 from app.supervisor.regions import Box, Capsule, Sphere, icosphere
-from app.viewer import MM, RISK_COLORS, PortInUse, arm_points, check_port_free, residual_colors, triglide_drawing
+from app.viewer import PortInUse, check_port_free
+from app.viewer.geometry import MM, RISK_COLORS, arm_points, residual_colors, triglide_drawing
 
 FLOAT32_MM = 1e-4
 
@@ -298,7 +299,7 @@ def test_a_failing_part_is_logged_once_and_the_loop_carries_on(clean, caplog):
     start = viewer.frames
     wait_frames(viewer, 10)
     assert viewer.frames >= start + 10, "the loop carries on"
-    records = [r for r in caplog.records if r.name == "app.viewer"]
+    records = [r for r in caplog.records if r.name == "app.viewer.scene"]
     assert len(records) == 1 and "regions" in records[0].getMessage() and records[0].exc_info is not None
     sup.set_regions([])
     wait_frames(viewer)

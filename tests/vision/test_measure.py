@@ -27,7 +27,7 @@ from vision_support import (
 
 from calib_core import se3
 from calib_core.errors import InputError
-from calib_core.robot import default_robot
+from calib_core.formats import default_robot
 from calib_core.vision.measure import MeasurementError, measure_pair, read_image, remeasure_poses
 from calib_core.vision.render import render_pair
 from calib_core.vision.triangulate import triangulate

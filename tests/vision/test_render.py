@@ -18,11 +18,11 @@ import cv2
 import numpy as np
 import pytest
 
-from calib_core.formats import load_measurements
-from calib_core.robot import default_robot, pattern_grid
-from calib_core.simulate import SimulationConfig, visible
+from calib_core.formats import default_robot, load_measurements
+from calib_core.robot import pattern_grid
 from calib_core.vision.camera import StereoCamera, default_stereo_camera
 from calib_core.vision.render import board_texture, normalized_grid, render_pair, render_view
+from calib_core.workspace import ViewLimits, visible
 
 ROWS, COLS, SQUARE = 6, 9, 10.0  # the shipped robot's board: 7 × 10 squares
 PATTERN = pattern_grid(ROWS, COLS, SQUARE)
@@ -211,18 +211,18 @@ def test_board_behind_the_camera_leaves_the_background(camera):
     assert 30 < nothing.mean() < 150 and nothing.std() > 3  # a non-uniform, not black background
 
 
-# ----------------------------------------------------------------------------- simulate
+# ---------------------------------------------------------------------------- workspace
 def test_visible_requires_the_corners_inside_both_images(robot, camera):
     """With ``stereo`` set, a pose inside the angular field of view but off the images is refused."""
-    cfg = SimulationConfig(stereo=camera)
+    cfg = ViewLimits(stereo=camera)
     T = np.stack([_pose(1000.0), _pose(1000.0, x=420.0)])  # x/z = 0.42 < 0.5, but u ≈ 1400 px
-    assert visible(robot, T, SimulationConfig()).tolist() == [True, True]
+    assert visible(robot, T, ViewLimits()).tolist() == [True, True]
     assert visible(robot, T, cfg).tolist() == [True, False]
     # and the margin counts: a corner 10 px inside the left image is refused with 20 px margin
     xs = robot.pattern[:, 0].max()
     x = (camera.width - 1 - 10 - camera.M1[0, 2]) / camera.M1[0, 0] * 1000.0 - xs
     assert not visible(robot, _pose(1000.0, x=x)[None], cfg)[0]
-    assert visible(robot, _pose(1000.0, x=x)[None], SimulationConfig(stereo=camera, image_margin_px=5.0))[0]
+    assert visible(robot, _pose(1000.0, x=x)[None], ViewLimits(stereo=camera, image_margin_px=5.0))[0]
 
 
 _SCRIPT = Path(sys.executable).with_name("hybridcal")

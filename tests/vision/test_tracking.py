@@ -12,7 +12,7 @@ import pytest
 from vision_support import COLS, PATTERN, ROWS, SQUARE, board_pose, in_both, pose_error
 
 from calib_core.errors import InputError
-from calib_core.robot import default_robot
+from calib_core.formats import default_robot
 from calib_core.vision.tracking import (
     CameraError,
     FolderSource,

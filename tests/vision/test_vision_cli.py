@@ -17,7 +17,7 @@ import pytest
 from vision_support import N_CORNERS, assert_one_line_error, run_cli
 
 from calib_core import se3
-from calib_core.robot import default_robot
+from calib_core.formats import default_robot
 
 BOARD = ["--rows", "6", "--cols", "9", "--square", "10"]
 

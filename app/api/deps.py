@@ -1,0 +1,107 @@
+"""The routers' dependencies: who is asking (a bearer token whose role may do the action) and the
+services they call, as ``Annotated`` aliases (the FastAPI full-stack template's ``deps.py``)."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import Depends, Request
+from starlette.concurrency import run_in_threadpool
+from starlette.requests import HTTPConnection
+
+from app.auth import PERMISSIONS, Principal, TokenCache
+from app.errors import Forbidden, Unauthorized
+from app.events import EventHub
+from app.runtime import Runtime
+from app.services.audit import AuditStore
+from app.services.capture import CaptureService
+from app.services.regions import RegionService
+from app.services.sessions import SessionService
+from app.settings import Settings
+from app.viewer import Viewer
+
+
+def bearer_token(conn: HTTPConnection) -> str:
+    """The bearer token of a request (``Authorization: Bearer``), or of a WebSocket, which may also
+    carry it as ``?token=`` (browsers cannot set headers on a WebSocket); "" if none."""
+    scheme, _, token = conn.headers.get("authorization", "").partition(" ")
+    if scheme.lower() == "bearer" and token.strip():
+        return token.strip()
+    return conn.query_params.get("token", "") if conn.scope["type"] == "websocket" else ""
+
+
+async def principal_of(tokens: TokenCache, token: str) -> Principal | None:
+    """A cache hit is a dict lookup, answered on the event loop; a miss queries the database, in
+    the thread pool (a query on the loop would stall every request and the event stream)."""
+    if not token:
+        return None
+    return tokens.cached(token) or await run_in_threadpool(tokens.authenticate, token)
+
+
+def require(action: str):
+    """Dependency: a valid token (:class:`Unauthorized` otherwise) whose role may do ``action``
+    (:class:`Forbidden` otherwise)."""
+
+    async def dep(request: Request) -> Principal:  # async: no thread-pool hop (a cache hit is a dict lookup)
+        principal = await principal_of(request.app.state.tokens, bearer_token(request))
+        if principal is None:
+            raise Unauthorized("missing or invalid bearer token")
+        if not principal.may(action):
+            allowed = ", ".join(sorted(PERMISSIONS[action]))
+            raise Forbidden(f"role '{principal.role}' may not {action.replace('_', ' ')} (needs {allowed})")
+        return principal
+
+    return dep
+
+
+CanRead = Annotated[Principal, Depends(require("read"))]
+CanEstop = Annotated[Principal, Depends(require("estop"))]
+CanCalibrate = Annotated[Principal, Depends(require("calibrate"))]
+CanRequestMode = Annotated[Principal, Depends(require("mode"))]
+CanTakeOver = Annotated[Principal, Depends(require("takeover"))]
+CanReset = Annotated[Principal, Depends(require("reset"))]
+CanAcknowledge = Annotated[Principal, Depends(require("acknowledge"))]
+CanEditRegions = Annotated[Principal, Depends(require("regions"))]
+CanView = Annotated[Principal, Depends(require("view"))]
+
+
+def _runtime(request: Request) -> Runtime:
+    return request.app.state.runtime
+
+
+def _sessions(request: Request) -> SessionService:
+    return request.app.state.sessions
+
+
+def _capture(request: Request) -> CaptureService:
+    return request.app.state.capture
+
+
+def _regions(request: Request) -> RegionService:
+    return request.app.state.regions
+
+
+def _audit(request: Request) -> AuditStore:
+    return request.app.state.audit
+
+
+def _hub(request: Request) -> EventHub:
+    return request.app.state.hub
+
+
+def _settings(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+def _viewer(request: Request) -> Viewer | None:
+    return request.app.state.viewer
+
+
+RuntimeDep = Annotated[Runtime, Depends(_runtime)]
+SessionsDep = Annotated[SessionService, Depends(_sessions)]
+CaptureDep = Annotated[CaptureService, Depends(_capture)]
+RegionsDep = Annotated[RegionService, Depends(_regions)]
+AuditDep = Annotated[AuditStore, Depends(_audit)]
+HubDep = Annotated[EventHub, Depends(_hub)]
+SettingsDep = Annotated[Settings, Depends(_settings)]
+ViewerDep = Annotated[Viewer | None, Depends(_viewer)]

@@ -1,0 +1,145 @@
+"""Guided capture: move the robot to the next pose, grab a stereo pair, measure it, store it.
+
+Only in ``calibrating`` (the robot moves on its own), one capture at a time. Any transition of
+the supervisor during a capture — even one back to ``calibrating`` — interrupts it: the capture
+was asked for before that hold, so it does not go on after it. The motion is commanded only
+after planning, once the mode is re-checked (the supervisor may hold the robot while a plan
+takes ~1 s).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+import uuid
+from pathlib import Path
+
+import cv2
+import numpy as np
+from starlette.concurrency import run_in_threadpool
+
+from app.errors import BoardNotMeasured, Busy, CameraUnavailable, CaptureInterrupted, CaptureTimeout, Conflict
+from app.events import EventHub
+from app.numbers import finite_or_none
+from app.runtime import Runtime
+from app.supervisor import Mode
+from calib_core.errors import InputError
+from calib_core.vision.measure import MeasurementError, measure_pair
+from calib_core.vision.tracking import StereoFrame
+
+from . import planning
+from .sessions import SessionService
+
+MOVE_TIMEOUT_S = 30.0  # a planned pose is ~2–3 s of motion away
+POLL_S = 0.02
+
+
+class CaptureService:
+    """Captures into the sessions of :class:`SessionService` with the runtime's robot and camera."""
+
+    def __init__(self, sessions: SessionService, runtime: Runtime, hub: EventHub, *, data_dir: Path):
+        self.sessions, self.runtime, self.hub, self.data_dir = sessions, runtime, hub, Path(data_dir)
+        self._lock = asyncio.Lock()
+
+    async def capture(
+        self, session_id: str, *, q_serial: list[float] | None = None, q_parallel: list[float] | None = None
+    ) -> dict:
+        """Move to the given joints (both or neither: then the suggested next pose), grab, measure
+        and store; returns the stored pose with its ``measurement``."""
+        rt, sup = self.runtime, self.runtime.supervisor
+        if sup.mode is not Mode.CALIBRATING:
+            raise Conflict(f"capture moves the robot: request 'calibrating' first (mode is {sup.mode.value})")
+        if self._lock.locked():
+            raise Busy("a capture is already in progress")
+        entered = sup.since  # any transition during the capture interrupts it, even one back
+
+        def check_not_interrupted() -> None:
+            if sup.mode is not Mode.CALIBRATING or sup.since != entered:
+                raise CaptureInterrupted(f"capture interrupted: the mode changed (now {sup.mode.value})")
+
+        async with self._lock:
+            self.sessions.get(session_id)  # 404 before moving
+            if (q_serial is None) != (q_parallel is None):
+                raise InputError("give both q_serial and q_parallel, or neither (the suggested pose)")
+            if q_serial is None:
+                nxt = await run_in_threadpool(self._plan, session_id)
+                q_serial, q_parallel = nxt["q_serial"], nxt["q_parallel"]
+            q, qp = np.asarray(q_serial, float), np.asarray(q_parallel, float)
+            # Planning took a while: the supervisor may have held the robot meanwhile. Never command
+            # a motion outside calibrating (the transition's own stop came before this command).
+            check_not_interrupted()
+            rt.hardware.robot.command(q, qp)
+            self.hub.publish("capture", session=session_id, state="moving", q_serial=q.tolist(), q_parallel=qp.tolist())
+            await self._wait_until_reached(check_not_interrupted)
+            self.hub.publish("capture", session=session_id, state="measuring")
+            frame = await run_in_threadpool(rt.hardware.camera.grab)
+            if frame is None:
+                raise CameraUnavailable("the camera delivers no frames")
+            jq, jp = rt.hardware.robot.joints()
+            out = await run_in_threadpool(self._measure_and_store, session_id, frame, jq, jp)
+        self.hub.publish("capture", session=session_id, state="stored", index=out["index"])
+        self.hub.publish("pose", session=session_id, index=out["index"], source="capture")
+        return out
+
+    def _plan(self, session_id: str) -> dict:
+        rt = self.runtime
+        return planning.next_pose(
+            self.sessions, session_id, stereo=rt.stereo, current=rt.hardware.robot.joints(), tracked=rt.tracked_pose()
+        )
+
+    async def _wait_until_reached(self, check_not_interrupted) -> None:
+        """Until the robot stands at its target; stops it (and raises) on an interruption or timeout."""
+        robot = self.runtime.hardware.robot
+        t0 = time.monotonic()
+        while robot.moving:
+            try:
+                check_not_interrupted()
+            except CaptureInterrupted:
+                robot.stop()
+                raise
+            if time.monotonic() - t0 > MOVE_TIMEOUT_S:
+                robot.stop()
+                raise CaptureTimeout("the robot did not reach the pose in time")
+            await asyncio.sleep(POLL_S)
+
+    def _measure_and_store(self, session_id: str, frame: StereoFrame, q: np.ndarray, p: np.ndarray) -> dict:
+        """Measure a grabbed stereo pair, keep its images, store the pose."""
+        robot = self.sessions.robot(session_id)
+        try:
+            m = measure_pair(
+                self.runtime.stereo, frame.left, frame.right, robot.pattern_rows, robot.pattern_cols, robot.pattern
+            )
+        except MeasurementError as exc:  # the request was fine: the camera did not see a usable board
+            raise BoardNotMeasured(f"the stereo pair at this pose gives no board: {exc}") from None
+        images = self._save_images(session_id, frame)
+        pose = {
+            "q_serial": q.tolist(),
+            "q_parallel": p.tolist(),
+            "points_camera": m.points_camera.tolist(),
+            "points_covariance": m.covariance.tolist(),
+            "images": images,
+        }
+        stored = self.sessions.add_pose(session_id, pose, source="capture")
+        stored["measurement"] = {
+            "T_camera_pattern": m.T_camera_pattern.tolist(),
+            "pixel_sigma": m.pixel_sigma,
+            "epipolar_rms_px": m.epipolar_rms_px,
+            "reprojection_rms_px": finite_or_none(m.reprojection_rms_px),
+        }
+        return stored
+
+    def _save_images(self, session_id: str, frame: StereoFrame) -> dict[str, str]:
+        """The pair as PNGs under ``data_dir/images/<session>/`` (written whole, then renamed);
+        their paths relative to ``data_dir``."""
+        folder = self.data_dir / "images" / session_id
+        folder.mkdir(parents=True, exist_ok=True)
+        stamp = uuid.uuid4().hex[:8]
+        names = {}
+        for side, img in (("left", frame.left), ("right", frame.right)):
+            path = folder / f"{stamp}_{side}.png"
+            tmp = path.with_suffix(".tmp.png")
+            if not cv2.imwrite(str(tmp), img):
+                raise OSError(f"cannot write {path}")
+            tmp.replace(path)
+            names[side] = str(path.relative_to(self.data_dir))
+        return names
