@@ -21,12 +21,8 @@ The full run writes ``benchmarks/results/identification.md`` and ``identificatio
 from __future__ import annotations
 
 import argparse
-import datetime as dt
-import gc
-import os
 import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import common  # benchmarks/common.py (run as a script: its folder is on sys.path)
@@ -56,7 +52,6 @@ LABELS = {
 }
 FIGURES = ("Ta_trans_mm", "Ta_rot_rad", "Tb_trans_mm", "Tb_rot_rad")
 FIGURE_LABELS = ("T_a translation (mm)", "T_a rotation (rad)", "T_b translation (mm)", "T_b rotation (rad)")
-RESULTS_DIR = Path(__file__).resolve().parent / "results"
 
 # Targets of the issue.
 CRLB_FACTOR = 1.2  # points-ml RMS ≤ 1.2 × CRLB on all four figures
@@ -195,19 +190,6 @@ def efficient_ratio_band(covs: list[Array], T_a: Array, T_b: Array, n_mc: int = 
 
 
 # ------------------------------------------------------------------------------------- timing
-def timed(fn: Callable[[], object]) -> float:
-    """Wall time (s) of one call, garbage collector paused (as ``timeit`` does)."""
-    gc_was = gc.isenabled()
-    gc.disable()
-    try:
-        t0 = time.perf_counter()
-        fn()
-        return time.perf_counter() - t0
-    finally:
-        if gc_was:
-            gc.enable()
-
-
 def time_methods(data: list[MeasurementSet], repeats: int) -> dict[str, dict[str, list[float]]]:
     """Per method: wall times of the whole call and (paper, points-ml) ``solve_seconds``, in s.
 
@@ -219,11 +201,11 @@ def time_methods(data: list[MeasurementSet], repeats: int) -> dict[str, dict[str
         for r in range(repeats):
             order = METHODS[r % len(METHODS) :] + METHODS[: r % len(METHODS)]
             for m in order:
-                box: list = []
-                out[m]["wall"].append(timed(lambda m=m, box=box, ms=ms: box.append(run_method(ms, m))))
+                wall, (_, _, solve) = common.timed(lambda m=m, ms=ms: run_method(ms, m))
+                out[m]["wall"].append(wall)
                 out[m]["set"].append(s)
-                if box[0][2] is not None:
-                    out[m]["solve"].append(box[0][2])
+                if solve is not None:
+                    out[m]["solve"].append(solve)
     return out
 
 
@@ -240,30 +222,14 @@ def fmt_fig(i: int, x: float) -> str:
     return fmt_mm(x) if FIGURES[i].endswith("mm") else fmt_rad(x)
 
 
-def md_table(header: list[str], rows: list[list[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
-    return "\n".join(lines)
-
-
-def verdict(ok: bool) -> str:
-    return "PASS" if ok else "MISS"
-
-
 def machine_info() -> dict:
-    thread_vars = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
-    threads = {k: os.environ[k] for k in thread_vars if k in os.environ}
-    return {
-        **common.machine_info(),
-        "numpy": np.__version__,
-        "scipy": scipy.__version__,
-        "opencv": cv2.__version__,
-        "thread_env": threads,
-    }
-
-
-def source_info() -> dict:
-    return common.source_info("calib_core")
+    """The common record, the numerical libraries' versions, and the BLAS/OpenMP thread variables set."""
+    return common.machine_info(
+        numpy=np.__version__,
+        scipy=scipy.__version__,
+        opencv=cv2.__version__,
+        thread_env=common.thread_env(("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")),
+    )
 
 
 def render_markdown(res: dict) -> str:
@@ -304,7 +270,7 @@ def render_markdown(res: dict) -> str:
     rows = []
     for m in (*METHODS, "crlb"):
         rows.append([LABELS[m]] + [fmt_fig(i, acc["rms"][m][f]) for i, f in enumerate(FIGURES)])
-    out.append(md_table(["method", *FIGURE_LABELS], rows) + "\n")
+    out.append(common.md_table(["method", *FIGURE_LABELS], rows) + "\n")
 
     out.append("### Ratios\n")
     band = acc["efficient_ratio_band"]
@@ -316,7 +282,7 @@ def render_markdown(res: dict) -> str:
         ["efficient estimator / CRLB, 5–95 % over sets*"]
         + [f"{band['q05'][f]:.2f}–{band['q95'][f]:.2f}" for f in FIGURES],
     ]
-    out.append(md_table(["ratio", *FIGURE_LABELS], rows) + "\n")
+    out.append(common.md_table(["ratio", *FIGURE_LABELS], rows) + "\n")
     ps = acc["points_ml_per_set_ratio"]
     out.append(
         f"OpenCV Shah / points-ml on T_a translation: **{acc['ratio_shah_points_ml_Ta_trans']:.1f}×** "
@@ -353,7 +319,7 @@ def render_markdown(res: dict) -> str:
             ]
         )
     out.append(
-        md_table(
+        common.md_table(
             [
                 "method",
                 "calibrate() / call, median ms",
@@ -376,7 +342,7 @@ def render_markdown(res: dict) -> str:
 
     out.append("## 3000 poses (points-ml)\n")
     out.append(
-        md_table(
+        common.md_table(
             ["", "median ms", "ratio to the 30-pose median"],
             [
                 [
@@ -419,8 +385,8 @@ def render_markdown(res: dict) -> str:
     )
 
     out.append("## Targets\n")
-    rows = [[t["target"], t["measured"], verdict(t["pass"])] for t in res["targets"]]
-    out.append(md_table(["target", "measured", "result"], rows) + "\n")
+    rows = [[t["target"], t["measured"], common.verdict(t["pass"])] for t in res["targets"]]
+    out.append(common.md_table(["target", "measured", "result"], rows) + "\n")
     return "\n".join(out)
 
 
@@ -437,7 +403,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--sets must be between 1 and {len(SEEDS)}")
     repeats = args.repeats or (2 if args.quick else 15)
     big_repeats, big_warmup = (1, 0) if args.quick else (7, 1)
-    out_dir = args.output if args.output is not None else (None if args.quick else RESULTS_DIR)
+    out_dir = common.results_dir(args.output, args.quick)
 
     t_start = time.perf_counter()
     robot, raw = default_robot(), default_robot_description()
@@ -484,10 +450,13 @@ def main(argv: list[str] | None = None) -> int:
         for m in METHODS:
             run_method(ms, m)
     times = time_methods(data, repeats)
-    med = {m: 1e3 * float(np.median(times[m]["wall"])) for m in METHODS}
-    med_solve = {m: 1e3 * float(np.median(times[m]["solve"])) for m in METHODS if times[m]["solve"]}
-    p10 = {m: 1e3 * float(np.quantile(times[m]["wall"], 0.1)) for m in METHODS}
-    p90 = {m: 1e3 * float(np.quantile(times[m]["wall"], 0.9)) for m in METHODS}
+    wall = {m: common.summary(times[m]["wall"], ("median", "p10", "p90"), scale=1e3) for m in METHODS}
+    med = {m: wall[m]["median_ms"] for m in METHODS}
+    med_solve = {  # OpenCV has no solve_seconds
+        m: common.summary(times[m]["solve"], ("median",), scale=1e3)["median_ms"] for m in METHODS if times[m]["solve"]
+    }
+    p10 = {m: wall[m]["p10_ms"] for m in METHODS}
+    p90 = {m: wall[m]["p90_ms"] for m in METHODS}
     per_set_med = {
         m: np.array([np.median(np.array(times[m]["wall"])[np.array(times[m]["set"]) == s]) for s in range(n_sets)])
         for m in METHODS
@@ -506,21 +475,19 @@ def main(argv: list[str] | None = None) -> int:
     round_ratio_solve: list[float] = []
     k = 0
     for r in range(big_warmup + big_repeats):
-        box: list = []
-        w = timed(lambda box=box: box.append(calibrate(ms_big, method="points-ml")))
+        w, cal_big = common.timed(lambda: calibrate(ms_big, method="points-ml"))
         sm, sm_solve = [], []
         for _ in range(SMALL_PER_ROUND):
-            small: list = []
-            sm.append(timed(lambda ms=data[k % n_sets], small=small: small.append(calibrate(ms, method="points-ml"))))
-            sm_solve.append(small[0].solve_seconds)
+            s_small, cal_small = common.timed(lambda ms=data[k % n_sets]: calibrate(ms, method="points-ml"))
+            sm.append(s_small)
+            sm_solve.append(cal_small.solve_seconds)
             k += 1
         if r >= big_warmup:
             big_wall.append(w)
-            big_solve.append(box[0].solve_seconds)
+            big_solve.append(cal_big.solve_seconds)
             small_wall += sm
             round_ratio.append(w / float(np.median(sm)))
-            round_ratio_solve.append(box[0].solve_seconds / float(np.median(sm_solve)))
-    cal_big = box[0]
+            round_ratio_solve.append(cal_big.solve_seconds / float(np.median(sm_solve)))
     F_big, _ = fisher_information(robot, ms_big, cfg_big)
     crlb_big = crlb_figures(np.linalg.inv(F_big), T_a, T_b)
     ea, ra = pose_error(cal_big.T_a, T_a)
@@ -583,10 +550,10 @@ def main(argv: list[str] | None = None) -> int:
 
     res = {
         "command": " ".join(["python benchmarks/bench_identification.py", *(sys.argv[1:] if argv is None else argv)]),
-        "date": dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
+        "date": common.utc_stamp(),
         "runtime_s": 0.0,
         "machine": machine_info(),
-        "source": source_info(),
+        "source": common.source_info("calib_core"),
         "config": {
             "sets": n_sets,
             "seeds": seeds,
