@@ -19,8 +19,6 @@ The full run writes ``benchmarks/results/supervisor.md`` and ``supervisor.json``
 from __future__ import annotations
 
 import argparse
-import datetime as dt
-import gc
 import os
 import platform
 import sys
@@ -48,7 +46,6 @@ from calib_core.robot import default_robot  # noqa: E402
 from calib_core.se3 import exp_se3  # noqa: E402
 from calib_core.simulate import TABLE1_IDENTIFIED_XI_A, TABLE1_IDENTIFIED_XI_B  # noqa: E402
 
-RESULTS_DIR = ROOT / "benchmarks" / "results"
 Q_SERIAL = np.array([0.1, 0.5, -0.5, 0.2, 0.0])
 P_PARALLEL = np.array([30.0, 30.0, 30.0])
 FLOOD_THREADS = 4
@@ -105,15 +102,8 @@ def sphere_regions(tool: np.ndarray, n: int, seed: int = 0) -> list[Sphere]:
 
 # ------------------------------------------------------------------------------ measures
 def percentiles(ns: list[int] | np.ndarray) -> dict:
-    a = np.asarray(ns, dtype=float) / 1e3  # µs
-    return {
-        "n": int(a.size),
-        "p50_us": float(np.percentile(a, 50)),
-        "p90_us": float(np.percentile(a, 90)),
-        "p99_us": float(np.percentile(a, 99)),
-        "max_us": float(a.max()),
-        "mean_us": float(a.mean()),
-    }
+    """n, p50, p90, p99, max, mean of durations given in ns, in µs (``p50_us``, …)."""
+    return common.summary(ns, unit="us", scale=1e-3)
 
 
 def estop_latency(n: int, *, flood: bool, switch_interval: float | None = None, button: bool = False) -> dict:
@@ -160,33 +150,32 @@ def estop_latency(n: int, *, flood: bool, switch_interval: float | None = None, 
     lat = np.empty(n, dtype=np.int64)
     call = np.empty(n, dtype=np.int64)
     lost = 0
-    gc.disable()
-    t_start = time.perf_counter()
     try:
-        for i in range(n):
-            if i % AUDIT_ROTATE == 0:
-                sup.audit = AuditLog()
-            sup.reset(actor="bench")
-            sup.acknowledge_alarms(actor="bench")
-            if button:
-                done.clear()
-                t0 = time.perf_counter_ns()
-                pressed.set()
-                done.wait()
-                out, t1 = seen["out"], seen["t"]
-                lat[i] = call[i] = t1 - t0
-            else:
-                t0 = time.perf_counter_ns()
-                out = sup.estop(actor="bench")
-                t1 = time.perf_counter_ns()
-                while sup.mode is not Mode.FAULT:  # what the caller observes (it is fault on return)
-                    pass
-                t2 = time.perf_counter_ns()
-                lat[i], call[i] = t2 - t0, t1 - t0
-            lost += out.mode is not Mode.FAULT
+        with common.gc_paused():
+            t_start = time.perf_counter()
+            for i in range(n):
+                if i % AUDIT_ROTATE == 0:
+                    sup.audit = AuditLog()
+                sup.reset(actor="bench")
+                sup.acknowledge_alarms(actor="bench")
+                if button:
+                    done.clear()
+                    t0 = time.perf_counter_ns()
+                    pressed.set()
+                    done.wait()
+                    out, t1 = seen["out"], seen["t"]
+                    lat[i] = call[i] = t1 - t0
+                else:
+                    t0 = time.perf_counter_ns()
+                    out = sup.estop(actor="bench")
+                    t1 = time.perf_counter_ns()
+                    while sup.mode is not Mode.FAULT:  # what the caller observes (it is fault on return)
+                        pass
+                    t2 = time.perf_counter_ns()
+                    lat[i], call[i] = t2 - t0, t1 - t0
+                lost += out.mode is not Mode.FAULT
+            wall = time.perf_counter() - t_start
     finally:
-        wall = time.perf_counter() - t_start
-        gc.enable()
         stop.set()
         pressed.set()
         for t in threads + ([waiter] if waiter else []):
@@ -216,8 +205,7 @@ def tick_cost(label: str, regions, n_ticks: int, every: int = 1) -> dict:
     ticks = np.empty(n_ticks, dtype=np.int64)
     clear, consistency = [], []
     n_entries = len(sup.audit)
-    gc.disable()
-    try:
+    with common.gc_paused():
         for i in range(n_ticks):
             sup.observe_pose(sup.T, time.monotonic())
             t0 = time.perf_counter_ns()
@@ -231,8 +219,6 @@ def tick_cost(label: str, regions, n_ticks: int, every: int = 1) -> dict:
                 t3 = time.perf_counter_ns()
                 clear.append(t2 - t1)
                 consistency.append(t3 - t2)
-    finally:
-        gc.enable()
     assert sup.mode is Mode.ACTIVE and len(sup.audit) == n_entries, "the steady state changed something"
     triangles = sum(len(r.faces) for r in regions if isinstance(r, Mesh))
     g = sup.guard_values(entering=False)
@@ -270,27 +256,17 @@ def mesh_distance_calls(tool: np.ndarray, n: int) -> list[dict]:
 
 # ----------------------------------------------------------------------------- reporting
 def machine_info() -> dict:
-    return {
-        **common.machine_info(),
-        "implementation": platform.python_implementation(),
-        "numpy": np.__version__,
-        "switch_interval_s": sys.getswitchinterval(),
-        "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
-    }
-
-
-def source_info() -> dict:
-    return common.source_info("app")
+    """The common record, the interpreter and its GIL switch interval, and the load before the run."""
+    return common.machine_info(
+        implementation=platform.python_implementation(),
+        numpy=np.__version__,
+        switch_interval_s=sys.getswitchinterval(),
+        load_average_1min=os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+    )
 
 
 def us(x: float) -> str:
     return f"{x:,.1f}" if x < 1000 else f"{x:,.0f}"
-
-
-def md_table(header: list[str], rows: list[list[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
-    return "\n".join(lines)
 
 
 def latency_row(name: str, n: int, r: dict) -> list[str]:
@@ -348,7 +324,7 @@ def render_markdown(res: dict) -> str:
         "its guards and writes an audit entry). A fresh audit log every "
         f"{AUDIT_ROTATE} e-stops keeps the flood's entries from filling memory.",
         "",
-        md_table(
+        common.md_table(
             ["scenario", "calls", "p50 (µs)", "p90 (µs)", "p99 (µs)", "max (µs)", "e-stops lost", "flood events/s"],
             [
                 latency_row("idle", n, idle),
@@ -370,7 +346,7 @@ def render_markdown(res: dict) -> str:
         "A real e-stop comes from a thread that is *waiting* (a button or a network handler); it must wake "
         "up and get the GIL first:",
         "",
-        md_table(
+        common.md_table(
             [
                 "e-stop from a waiting thread",
                 "calls",
@@ -402,7 +378,7 @@ def render_markdown(res: dict) -> str:
         "`clearance` = `sup.clearance()` (the region distances), `consistency` = the kinematic "
         "prediction (`robot.forward`) compared with the tracked pose.",
         "",
-        md_table(
+        common.md_table(
             [
                 "regions",
                 "triangles",
@@ -439,7 +415,7 @@ def render_markdown(res: dict) -> str:
         f"into one array (one call) would make it ~{1 / max(1 - share, 1e-9):.1f}× faster; the per-triangle "
         "part stays.",
         "",
-        md_table(
+        common.md_table(
             ["triangles", "tool", "median (µs)", "p99 (µs)"],
             [
                 [f"{c['triangles']:,}", c["where"], us(c["call"]["p50_us"]), us(c["call"]["p99_us"])]
@@ -490,16 +466,16 @@ def main(argv: list[str] | None = None) -> int:
     calls = mesh_distance_calls(tool, 50 if args.quick else 300)
 
     res = {
-        "date": dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
+        "date": common.utc_stamp(),
         "machine": machine,
         "load_average_1min_after": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
-        "source": source_info(),
+        "source": common.source_info("app"),
         "estop": estop,
         "tick": ticks,
         "mesh_distance": calls,
         "wall_s": time.perf_counter() - t0,
     }
-    out_dir = args.output or (None if args.quick else RESULTS_DIR)
+    out_dir = common.results_dir(args.output, args.quick)
     if out_dir is not None:
         common.write_results(out_dir, "supervisor", render_markdown(res), res)
     else:
