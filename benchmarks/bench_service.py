@@ -29,12 +29,10 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
-import datetime as dt
 import json
 import multiprocessing as mp
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -44,9 +42,7 @@ from pathlib import Path
 
 import common  # benchmarks/common.py (run as a script: its folder is on sys.path)
 
-ROOT = Path(__file__).resolve().parent.parent
-RESULTS_DIR = Path(__file__).resolve().parent / "results"
-sys.path.insert(0, str(ROOT))  # `app` for the in-process part
+sys.path.insert(0, str(common.ROOT))  # `app` for the in-process part
 HOST = "127.0.0.1"
 _SCRIPT = Path(sys.executable).with_name("hybridcal")
 HYBRIDCAL = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "app.cli"]
@@ -213,19 +209,13 @@ class Load:
 
 
 # ------------------------------------------------------------------------------------- the server
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((HOST, 0))
-        return s.getsockname()[1]
-
-
 class Server:
     def __init__(self, data_dir: Path, extra_path: str | None = None):
         self.data_dir = data_dir
         env = dict(ENV)
         if extra_path:  # e.g. httptools + uvloop installed elsewhere: uvicorn picks them up when importable
             env["PYTHONPATH"] = os.pathsep.join(p for p in (extra_path, env.get("PYTHONPATH")) if p)
-        self.port, self.viewer_port = free_port(), free_port()
+        self.port, self.viewer_port = common.free_port(HOST), common.free_port(HOST)
         self.log = open(data_dir / "server.log", "wb")
         self.proc = subprocess.Popen(
             [*HYBRIDCAL, "serve", "--sim", "--port", str(self.port), "--viewer-port", str(self.viewer_port)]
@@ -301,22 +291,9 @@ class Server:
 
 
 # ------------------------------------------------------------------------------------- statistics
-def pct(values, q: float) -> float | None:
-    import numpy as np
-
-    return float(np.percentile(np.asarray(values, float), q)) if len(values) else None
-
-
-def summary_ms(values_s) -> dict:
-    v = [x * 1e3 for x in values_s]
-    return {
-        "n": len(v),
-        "p50_ms": pct(v, 50),
-        "p90_ms": pct(v, 90),
-        "p99_ms": pct(v, 99),
-        "max_ms": max(v) if v else None,
-        "mean_ms": sum(v) / len(v) if v else None,
-    }
+def summary_ms(values_s: list[float]) -> dict:
+    """n, p50, p90, p99, max, mean (ms) of durations in s; None for each but n when there are none."""
+    return common.summary(values_s, scale=1e3)
 
 
 def machine_busy_seconds() -> float:
@@ -552,9 +529,8 @@ async def capture_phase(srv: Server, tokens: dict, n: int) -> dict:
     finally:
         await c.close()
 
-    def stats(key):
-        v = [r[key] for r in rows if key in r]
-        return {"n": len(v), "median_s": pct(v, 50), "p90_s": pct(v, 90), "max_s": max(v) if v else None}
+    def stats(key: str) -> dict:
+        return common.summary([r[key] for r in rows if key in r], ("n", "median", "p90", "max"), unit="s")
 
     return {
         "captures": n,
@@ -590,8 +566,6 @@ def component_costs(repeats: int = 2000) -> dict:
     """Median µs of the pieces of a GET /mode request in this process (no server, no load):
     the token lookup (SQLite query, and the token cache's hit), the supervisor's status with its
     guards (without and with a calibration in force), and the JSON of the answer."""
-    import gc
-
     import numpy as np
 
     from app.auth import TokenCache, authenticate, create_token
@@ -601,16 +575,14 @@ def component_costs(repeats: int = 2000) -> dict:
     from calib_core.simulate import SimulationConfig
 
     def timed(fn) -> float:
+        """Median µs of ``repeats`` calls after one warm-up call, garbage collector paused."""
         fn()
-        gc.disable()
-        try:
+        with common.gc_paused():
             ts = []
             for _ in range(repeats):
                 t0 = time.perf_counter_ns()
                 fn()
                 ts.append(time.perf_counter_ns() - t0)
-        finally:
-            gc.enable()
         return float(np.median(ts)) / 1e3
 
     out: dict[str, float] = {}
@@ -718,15 +690,12 @@ def pyspy_profile(srv: Server, tokens: dict, pyspy: str, seconds: float, warmup_
 
 # ----------------------------------------------------------------------------------- environment
 def machine_info(extra_path: str | None = None) -> dict:
+    """The common record, the web stack's versions (as the server finds them), the load at the start."""
     versions = {}
     for pkg in ("fastapi", "starlette", "uvicorn", "h11", "httptools", "uvloop", "sqlalchemy", "httpx", "websockets"):
         found = list(metadata.distributions(name=pkg, path=[extra_path, *sys.path] if extra_path else sys.path))
         versions[pkg] = found[0].version if found else None
-    return {
-        **common.machine_info(),
-        "packages": versions,
-        "loadavg_at_start": [round(x, 2) for x in os.getloadavg()],
-    }
+    return common.machine_info(packages=versions, loadavg_at_start=[round(x, 2) for x in os.getloadavg()])
 
 
 # ------------------------------------------------------------------------------------- markdown
@@ -740,16 +709,6 @@ def f1(x) -> str:
 
 def f2(x) -> str:
     return "–" if x is None else f"{x:,.2f}"
-
-
-def md_table(header: list[str], rows: list[list[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
-    return "\n".join(lines)
-
-
-def verdict(ok: bool) -> str:
-    return "PASS" if ok else "MISS"
 
 
 THROUGHPUT_ROWS = (
@@ -834,7 +793,7 @@ def render_markdown(res: dict) -> str:
         )
     header = ["endpoint", "calibration", "requests", "req/s", "req/s per round", "p50 (ms)", "p99 (ms)"]
     header += ["max (ms)", "server CPU", "client CPU", "tracking CPU", "other CPU", "answers"]
-    out.append(md_table(header, rows) + "\n")
+    out.append(common.md_table(header, rows) + "\n")
     ratios = []
     for mode_key, health_key, label in (("mode", "health", "no calibration"), ("mode_cal", "health_cal", "in force")):
         mo, he = thr[mode_key], thr[health_key]
@@ -850,7 +809,8 @@ def render_markdown(res: dict) -> str:
         "and the GIL is shared with the event loop and the other threads):\n"
     )
     out.append(
-        md_table(["piece of a GET /mode", "median (µs)"], [[k, f1(v)] for k, v in res["components"].items()]) + "\n"
+        common.md_table(["piece of a GET /mode", "median (µs)"], [[k, f1(v)] for k, v in res["components"].items()])
+        + "\n"
     )
     prof = res.get("profile")
     if prof and "error" not in prof:
@@ -864,7 +824,7 @@ def render_markdown(res: dict) -> str:
             "some CPU.\n"
         )
         rows = [[k, f"{v['share'] * 100:.1f} %", f0(v["us_per_request"])] for k, v in prof["groups"].items()]
-        out.append(md_table(["where (GIL held)", "share", "µs per request"], rows) + "\n")
+        out.append(common.md_table(["where (GIL held)", "share", "µs per request"], rows) + "\n")
         out.append(
             "*other*: samples whose stack py-spy could not unwind to its thread's root (nearly all framework frames: "
             "uvicorn, Starlette, anyio). "
@@ -904,7 +864,9 @@ def render_markdown(res: dict) -> str:
             s = e[part]
             first = label if part == "event" else ""
             rows.append([first, plabel, f0(s["n"]), f1(s["p50_ms"]), f1(s["p90_ms"]), f1(s["p99_ms"]), f1(s["max_ms"])])
-    out.append(md_table(["scenario", "span", "e-stops", "p50 (ms)", "p90 (ms)", "p99 (ms)", "max (ms)"], rows) + "\n")
+    out.append(
+        common.md_table(["scenario", "span", "e-stops", "p50 (ms)", "p90 (ms)", "p99 (ms)", "max (ms)"], rows) + "\n"
+    )
     lo, lg, idle = est["load"], est["load_generator"], est["idle"]
     out.append(
         f"E-stops without a fault answer or event: idle {idle['lost']}, under load {lo['lost']}. The GET /mode load "
@@ -938,7 +900,7 @@ def render_markdown(res: dict) -> str:
     ):
         s = cap["parts"][k]
         rows.append([label, f0(s["n"]), f2(s["median_s"]), f2(s["p90_s"]), f2(s["max_s"])])
-    out.append(md_table(["part", "captures", "median (s)", "p90 (s)", "max (s)"], rows) + "\n")
+    out.append(common.md_table(["part", "captures", "median (s)", "p90 (s)", "max (s)"], rows) + "\n")
     if cap["failures"]:
         out.append(
             f"Captures interrupted: {len(cap['failures'])} of {cap['captures']} — "
@@ -965,25 +927,25 @@ def render_markdown(res: dict) -> str:
         [
             f"GET /mode ≥ {MODE_RPS:,.0f} req/s (50 clients), no calibration in force",
             f"{f0(thr['mode']['rps'])} req/s",
-            verdict(t["mode_rps"]),
+            common.verdict(t["mode_rps"]),
         ],
         [
             f"GET /mode ≥ {MODE_RPS:,.0f} req/s (50 clients), calibration in force",
             f"{f0(thr['mode_cal']['rps'])} req/s",
-            verdict(t["mode_cal_rps"]),
+            common.verdict(t["mode_cal_rps"]),
         ],
         [
             f"e-stop → event p99 ≤ {ESTOP_P99_MS:.0f} ms, idle",
             f"{f1(idle['event']['p99_ms'])} ms",
-            verdict(t["estop_idle"]),
+            common.verdict(t["estop_idle"]),
         ],
         [
             f"e-stop → event p99 ≤ {ESTOP_P99_MS:.0f} ms, under GET /mode load",
             f"{f1(lo['event']['p99_ms'])} ms",
-            verdict(t["estop_load"]),
+            common.verdict(t["estop_load"]),
         ],
     ]
-    out.append(md_table(["target", "measured", "result"], rows) + "\n")
+    out.append(common.md_table(["target", "measured", "result"], rows) + "\n")
     return "\n".join(out)
 
 
@@ -1008,7 +970,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.quick:
         args.duration, args.warmup, args.estops, args.captures = 3.0, 1.0, 20, 2
-    out_dir = args.output if args.output is not None else (None if args.quick else RESULTS_DIR)
+    out_dir = common.results_dir(args.output, args.quick)
 
     t_start = time.perf_counter()
     machine = machine_info(args.server_path)
@@ -1076,10 +1038,10 @@ def main(argv: list[str] | None = None) -> int:
         problems = srv.log_problems()
 
     res = {
-        "generated": dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
+        "generated": common.utc_stamp(),
         "elapsed_s": time.perf_counter() - t_start,
         "machine": machine,
-        "source": source | {"app_changed_during_run": common.source_info("app")["app_sha256"] != source["app_sha256"]},
+        "source": source | {"app_changed_during_run": common.source_digest("app") != source["app_sha256"]},
         "config": {
             "concurrency": CONCURRENCY,
             "duration_s": args.duration,
