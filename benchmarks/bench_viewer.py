@@ -27,10 +27,8 @@ nothing unless ``--output`` is given.
 from __future__ import annotations
 
 import argparse
-import datetime as dt
 import gc
 import os
-import socket
 import sys
 import tempfile
 import threading
@@ -40,19 +38,11 @@ from pathlib import Path
 import common  # benchmarks/common.py (run as a script: its folder is on sys.path)
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))  # `app` is not part of the installed distribution's mapping
+sys.path.insert(0, str(common.ROOT))  # `app` is not part of the installed distribution's mapping
 
-RESULTS_DIR = ROOT / "benchmarks" / "results"
 HOST = "127.0.0.1"
 RATE_HZ = 30.0
 JITTER_MM = 0.01
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind((HOST, 0))
-        return s.getsockname()[1]
 
 
 # ---------------------------------------------------------------------------- the client
@@ -96,7 +86,7 @@ class Rig:
         from app.settings import Settings
         from app.viewer import Viewer
 
-        self.port = free_port()
+        self.port = common.free_port(HOST)
         settings = Settings(data_dir=tmp, sim=True, viewer_port=self.port)
         self.db = open_database(settings.url)
         self.rt = Runtime(settings, self.db, EventHub())
@@ -155,8 +145,7 @@ def frame_costs(rig: Rig, frames: int) -> dict:
     times = np.empty(frames)
     verdicts: set[tuple] = set()  # (nearest region, risk) seen: a change re-sends the tool's part
     gc.collect()
-    gc.disable()
-    try:
+    with common.gc_paused():
         for i in range(frames):
             rig.observe()
             t0 = time.perf_counter_ns()
@@ -164,15 +153,12 @@ def frame_costs(rig: Rig, frames: int) -> dict:
             times[i] = (time.perf_counter_ns() - t0) / 1e6
             st = rig.rt.tool_status()
             verdicts.add((st["nearest_region"], st["risk"]))
-    finally:
-        gc.enable()
     sent = {k: v.sent[k] - sent0.get(k, 0) for k in ("robot", "tool", "regions", "mode")}
+    stats = common.summary(times, ("median", "p99", "max"))
     return {
         "frames": frames,
-        "median_ms": float(np.median(times)),
-        "p99_ms": float(np.percentile(times, 99)),
-        "max_ms": float(times.max()),
-        "rate_at_median_hz": float(1e3 / np.median(times)),
+        **stats,
+        "rate_at_median_hz": 1e3 / stats["median_ms"],
         "parts_sent": sent,
         "verdicts_seen": sorted([str(a), str(b)] for a, b in verdicts),
     }
@@ -230,7 +216,7 @@ def service_rate(tmp: Path, seconds: float) -> dict:
     from app.main import create_app
     from app.settings import Settings
 
-    port = free_port()
+    port = common.free_port(HOST)
     app = create_app(Settings(data_dir=tmp, sim=True, viewer_port=port))
     out: dict = {}
     with TestClient(app):
@@ -283,8 +269,40 @@ def service_rate(tmp: Path, seconds: float) -> dict:
 
 # -------------------------------------------------------------------------------- report
 def render_markdown(res: dict) -> str:
-    m, src = res["machine"], res["source"]
-    fc = res["frame_cost"]
+    m, src, svc = res["machine"], res["source"], res["service"]
+    frame_rows = []
+    for row in res["frame_cost"]:
+        r = row["result"]
+        frame_rows.append(
+            [
+                row["robot"],
+                row["regions"],
+                row["selection"],
+                f"{r['frames']:,}",
+                f"{r['median_ms']:.3f}",
+                f"{r['p99_ms']:.3f}",
+                f"{r['max_ms']:.2f}",
+                f"{r['rate_at_median_hz']:,.0f}",
+                r["parts_sent"]["robot"],
+                r["parts_sent"]["tool"],
+                ", ".join("(" + ", ".join(x) + ")" for x in r["verdicts_seen"]),
+            ]
+        )
+    loop_rows = []
+    for state in ("still", "moving"):
+        r = svc[state]
+        loop_rows.append(
+            [
+                state,
+                f"{r['seconds']:.1f}",
+                r["frames"],
+                f"{r['rate_hz']:.1f}",
+                "meets" if r["rate_hz"] >= 20 else "**misses**",
+                r["errors"],
+                f"{r['bytes_per_s']:,.0f}",
+                f"{r['messages_per_s']:.1f}",
+            ]
+        )
     lines = [
         "# Viewer benchmark: frame cost, bytes to a client, loop rate",
         "",
@@ -307,18 +325,23 @@ def render_markdown(res: dict) -> str:
         "still, the tool part sends when the tracked tip moved more than the 0.05 mm deadband from where it was "
         "last drawn (5 σ of the jitter: rare) or the supervisor's verdict (nearest region, risk) changed.",
         "",
-        "| robot | regions | selection | frames | median (ms) | p99 (ms) | max (ms) | rate at the median (Hz) "
-        "| robot sent | tool sent | (nearest region, risk) seen |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        common.md_table(
+            [
+                "robot",
+                "regions",
+                "selection",
+                "frames",
+                "median (ms)",
+                "p99 (ms)",
+                "max (ms)",
+                "rate at the median (Hz)",
+                "robot sent",
+                "tool sent",
+                "(nearest region, risk) seen",
+            ],
+            frame_rows,
+        ),
     ]
-    for row in fc:
-        r = row["result"]
-        lines.append(
-            f"| {row['robot']} | {row['regions']} | {row['selection']} | {r['frames']:,} | {r['median_ms']:.3f} "
-            f"| {r['p99_ms']:.3f} | {r['max_ms']:.2f} | {r['rate_at_median_hz']:,.0f} "
-            f"| {r['parts_sent']['robot']} | {r['parts_sent']['tool']} "
-            f"| {', '.join('(' + ', '.join(x) + ')' for x in r['verdicts_seen'])} |"
-        )
     one = res["one_off_ms"]
     lines += [
         "",
@@ -332,21 +355,28 @@ def render_markdown(res: dict) -> str:
         "counting the payload bytes of the messages it receives while `update()` runs paced at 30 Hz "
         f"(viser sends uncompressed messages). Initial scene on connecting: {res['initial_scene_bytes']:,} bytes.",
         "",
-        "| scenario | seconds | frames | bytes/s | messages/s | bytes/frame | bytes/s at 30 Hz |",
-        "|---|---|---|---|---|---|---|",
+        common.md_table(
+            ["scenario", "seconds", "frames", "bytes/s", "messages/s", "bytes/frame", "bytes/s at 30 Hz"],
+            [
+                [
+                    name,
+                    f"{r['seconds']:.1f}",
+                    r["frames"],
+                    f"{r['bytes_per_s']:,.0f}",
+                    f"{r['messages_per_s']:.1f}",
+                    f"{r['bytes_per_frame']:,.0f}",
+                    f"{30 * r['bytes_per_frame']:,.0f}",
+                ]
+                for name, r in res["bytes"].items()
+            ],
+        ),
     ]
-    for name, r in res["bytes"].items():
-        lines.append(
-            f"| {name} | {r['seconds']:.1f} | {r['frames']} | {r['bytes_per_s']:,.0f} | {r['messages_per_s']:.1f} "
-            f"| {r['bytes_per_frame']:,.0f} | {30 * r['bytes_per_frame']:,.0f} |"
-        )
     lines += [
         "",
         "With 100 regions the rig's own guard evaluation (the supervisor's distances to 100 meshes, ~14 ms, "
         "done here in the frame's thread; the service does it in its tick thread) keeps the paced loop below "
         "30 Hz: bytes per frame is the comparable figure.",
     ]
-    svc = res["service"]
     lines += [
         "",
         "## 3. Loop rate in the running service",
@@ -355,17 +385,21 @@ def render_markdown(res: dict) -> str:
         "ticks at 50 Hz, the viewer's own thread at its 30 Hz target), a websocket client connected. "
         f"Initial scene on connecting: {svc['initial_scene_bytes']:,} bytes.",
         "",
-        "| robot | seconds | frames | loop rate (Hz) | vs 20 Hz required | failed parts | bytes/s | messages/s |",
-        "|---|---|---|---|---|---|---|---|",
+        common.md_table(
+            [
+                "robot",
+                "seconds",
+                "frames",
+                "loop rate (Hz)",
+                "vs 20 Hz required",
+                "failed parts",
+                "bytes/s",
+                "messages/s",
+            ],
+            loop_rows,
+        ),
+        "",
     ]
-    for state in ("still", "moving"):
-        r = svc[state]
-        ok = "meets" if r["rate_hz"] >= 20 else "**misses**"
-        lines.append(
-            f"| {state} | {r['seconds']:.1f} | {r['frames']} | {r['rate_hz']:.1f} | {ok} | {r['errors']} "
-            f"| {r['bytes_per_s']:,.0f} | {r['messages_per_s']:.1f} |"
-        )
-    lines.append("")
     return "\n".join(lines)
 
 
@@ -379,12 +413,12 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.quick:
         args.frames, args.seconds = 100, 1.5
-    out_dir = args.output if args.output is not None else (None if args.quick else RESULTS_DIR)
+    out_dir = common.results_dir(args.output, args.quick)
     import viser
 
     t_start = time.perf_counter()
     res: dict = {
-        "generated": dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
+        "generated": common.utc_stamp(),
         "machine": common.machine_info(),
         "source": common.source_info("app"),
         "viser": viser.__version__,
