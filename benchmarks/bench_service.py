@@ -37,6 +37,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from importlib import metadata
 from pathlib import Path
 
@@ -574,7 +575,7 @@ def component_costs(repeats: int = 2000) -> dict:
     from calib_core.robot import default_robot
     from calib_core.simulate import SimulationConfig
 
-    def timed(fn) -> float:
+    def median_us(fn: Callable[[], object]) -> float:
         """Median µs of ``repeats`` calls after one warm-up call, garbage collector paused."""
         fn()
         with common.gc_paused():
@@ -590,8 +591,8 @@ def component_costs(repeats: int = 2000) -> dict:
         db = open_database(f"sqlite:///{tmp}/x.sqlite3")
         token = create_token(db, "observer")
         cache = TokenCache(db)
-        out["token: SQLite query (authenticate)"] = timed(lambda: authenticate(db, token))
-        out["token: cache hit (TokenCache.authenticate)"] = timed(lambda: cache.authenticate(token))
+        out["token: SQLite query (authenticate)"] = median_us(lambda: authenticate(db, token))
+        out["token: cache hit (TokenCache.authenticate)"] = median_us(lambda: cache.authenticate(token))
         db.close()
 
     robot = default_robot()
@@ -602,12 +603,12 @@ def component_costs(repeats: int = 2000) -> dict:
     q, p = sample_poses(robot, truth, np.random.default_rng(7))
     sup.observe_joints(q[0], p[0])
     sup.observe_pose(robot.forward(q[0], p[0], truth.T_a, truth.T_b), time.monotonic())
-    out["supervisor status, no calibration in force"] = timed(sup.status)
+    out["supervisor status, no calibration in force"] = median_us(sup.status)
     sup.set_calibration(CalibrationInForce(truth.T_a, truth.T_b, sup.clock(), 0.05, "1"))
-    out["supervisor status, calibration in force"] = timed(sup.status)
-    out["  of which the consistency guard (robot.forward)"] = timed(sup._consistency_error)
+    out["supervisor status, calibration in force"] = median_us(sup.status)
+    out["  of which the consistency guard (robot.forward)"] = median_us(sup._consistency_error)
     status = sup.status()
-    out["JSON of the answer (json.dumps)"] = timed(lambda: json.dumps(status))
+    out["JSON of the answer (json.dumps)"] = median_us(lambda: json.dumps(status))
     return out
 
 

@@ -29,10 +29,9 @@ from pathlib import Path
 import common  # benchmarks/common.py (run as a script: its folder is on sys.path)
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))  # `app` is not part of the installed distribution's mapping
+sys.path.insert(0, str(common.ROOT))  # `app` is not part of the installed distribution's mapping
 
-from app.supervisor import (  # noqa: E402
+from app.supervisor import (
     AuditLog,
     CalibrationInForce,
     Mesh,
@@ -40,11 +39,11 @@ from app.supervisor import (  # noqa: E402
     Supervisor,
     SupervisorConfig,
 )
-from app.supervisor.regions import icosphere as library_icosphere  # noqa: E402
-from app.supervisor.table import Mode  # noqa: E402
-from calib_core.robot import default_robot  # noqa: E402
-from calib_core.se3 import exp_se3  # noqa: E402
-from calib_core.simulate import TABLE1_IDENTIFIED_XI_A, TABLE1_IDENTIFIED_XI_B  # noqa: E402
+from app.supervisor.regions import icosphere as library_icosphere
+from app.supervisor.table import Mode
+from calib_core.robot import default_robot
+from calib_core.se3 import exp_se3
+from calib_core.simulate import TABLE1_IDENTIFIED_XI_A, TABLE1_IDENTIFIED_XI_B
 
 Q_SERIAL = np.array([0.1, 0.5, -0.5, 0.2, 0.0])
 P_PARALLEL = np.array([30.0, 30.0, 30.0])
