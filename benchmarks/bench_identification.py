@@ -25,7 +25,6 @@ import sys
 import time
 from pathlib import Path
 
-import common  # benchmarks/common.py (run as a script: its folder is on sys.path)
 import cv2
 import numpy as np
 import scipy
@@ -37,6 +36,8 @@ from calib_core.identification.initial import robot_world_hand_eye
 from calib_core.registration import umeyama
 from calib_core.robot import HybridRobot
 from calib_core.simulate import SimulationConfig, ray_covariance, simulate
+
+import common  # benchmarks/common.py (run as a script: its folder is on sys.path)
 
 Array = np.ndarray
 

@@ -26,8 +26,9 @@ import threading
 import time
 from pathlib import Path
 
-import common  # benchmarks/common.py (run as a script: its folder is on sys.path)
 import numpy as np
+
+import common  # benchmarks/common.py (run as a script: its folder is on sys.path)
 
 sys.path.insert(0, str(common.ROOT))  # `app` is not part of the installed distribution's mapping
 

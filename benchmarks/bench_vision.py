@@ -65,17 +65,18 @@ import os
 import time
 from pathlib import Path
 
-import common  # benchmarks/common.py (this script's folder is on sys.path)
 import cv2
+
+import calib_core
+from calib_core.vision import default_stereo_camera
+
+import common  # benchmarks/common.py (this script's folder is on sys.path)
 from vision.accuracy import accuracy_benchmark
 from vision.cpd import CPD_PYTHON, cpd_benchmark, run_cpd_part
 from vision.pinning import machine_info
 from vision.report import render_markdown
 from vision.targets import targets
 from vision.tracking import tracking_benchmark
-
-import calib_core
-from calib_core.vision import default_stereo_camera
 
 SIZES = {
     "full": {

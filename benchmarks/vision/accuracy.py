@@ -9,8 +9,15 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-from common import timed  # benchmarks/common.py (the entry point's folder is on sys.path)
 from scipy.spatial.distance import cdist
+
+from calib_core.registration import umeyama
+from calib_core.vision import MeasurementError, measure_pair
+from calib_core.vision.camera import StereoCamera
+from calib_core.vision.pose import pose_from_points
+from calib_core.vision.render import render_pair
+
+from common import timed  # benchmarks/common.py (the entry point's folder is on sys.path)
 from vision.scene import (
     COLS,
     PATTERN,
@@ -24,12 +31,6 @@ from vision.scene import (
     random_visible_pose,
     rms,
 )
-
-from calib_core.registration import umeyama
-from calib_core.vision import MeasurementError, measure_pair
-from calib_core.vision.camera import StereoCamera
-from calib_core.vision.pose import pose_from_points
-from calib_core.vision.render import render_pair
 
 
 def plain_triangulate(camera: StereoCamera, left: Array, right: Array) -> Array:

@@ -20,14 +20,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 import scipy
-from common import timed  # benchmarks/common.py (the entry point's folder is on sys.path)
-from vision.scene import PATTERN, Array, Log, corners_in_camera, ms_stats, random_visible_pose, rms
 
 from calib_core import se3
 from calib_core.registration import rigid_cpd, umeyama
 from calib_core.simulate import ray_noise
 from calib_core.vision import default_stereo_camera
 from calib_core.vision.camera import StereoCamera
+
+from common import timed  # benchmarks/common.py (the entry point's folder is on sys.path)
+from vision.scene import PATTERN, Array, Log, corners_in_camera, ms_stats, random_visible_pose, rms
 
 CPD_PYTHON = Path(__file__).resolve().parent.parent / ".venv-cpd" / "bin" / "python"
 """The side venv's interpreter, with pycpd and probreg."""

@@ -37,10 +37,11 @@ def machine_info() -> dict:
     """The machine of a pinned run: ``nproc`` is the machine's cores (``os.cpu_count()``, not the one
     this process may use: that is ``affinity``), how it was pinned, the thread settings, versions and
     the load average at the start."""
-    import common  # benchmarks/common.py (the entry point's folder is on sys.path)
     import cv2
     import numpy as np
     import scipy
+
+    import common  # benchmarks/common.py (the entry point's folder is on sys.path)
 
     return {
         "nproc": os.cpu_count(),

@@ -7,6 +7,7 @@ targets. The same results JSON always renders the same text.
 from __future__ import annotations
 
 import numpy as np
+
 from common import md_table, verdict  # benchmarks/common.py (the entry point's folder is on sys.path)
 from vision.cpd import (
     CPD_CASES,

@@ -8,13 +8,14 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-import common  # benchmarks/common.py (the entry point's folder is on sys.path)
 import cv2
 import numpy as np
 
 from calib_core import se3
 from calib_core.robot import pattern_grid
 from calib_core.vision.camera import StereoCamera
+
+import common  # benchmarks/common.py (the entry point's folder is on sys.path)
 
 Array = np.ndarray
 Log = Callable[[str], None]  # where the parts report their progress (stderr)

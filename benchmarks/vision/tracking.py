@@ -14,6 +14,14 @@ from collections.abc import Callable
 
 import cv2
 import numpy as np
+
+from calib_core.vision import Tracker, detect_board
+from calib_core.vision.camera import StereoCamera
+from calib_core.vision.detect import board_roi, corner_sharpness
+from calib_core.vision.measure import measure_detections
+from calib_core.vision.render import default_background, render_pair
+from calib_core.vision.tracking import StereoFrame, SyntheticSource
+
 from common import timed  # benchmarks/common.py (the entry point's folder is on sys.path)
 from vision.scene import (
     COLS,
@@ -29,13 +37,6 @@ from vision.scene import (
     pose,
     pose_error,
 )
-
-from calib_core.vision import Tracker, detect_board
-from calib_core.vision.camera import StereoCamera
-from calib_core.vision.detect import board_roi, corner_sharpness
-from calib_core.vision.measure import measure_detections
-from calib_core.vision.render import default_background, render_pair
-from calib_core.vision.tracking import StereoFrame, SyntheticSource
 
 FPS = 60.0  # frame rate of the rendered trajectories (and the target)
 TARGET_FPS = 60.0
