@@ -4,7 +4,7 @@ PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
-# Debian's chromium, which the browser tests (tests/browser) drive through Playwright. Not a
+# Debian's chromium, which the browser tests (tests/e2e/browser) drive through Playwright. Not a
 # prerequisite when HYBRIDCAL_CHROMIUM names another one (or hides it: HYBRIDCAL_CHROMIUM=/nonexistent).
 CHROMIUM := /usr/bin/chromium
 BROWSER  := $(if $(HYBRIDCAL_CHROMIUM),,$(CHROMIUM))
@@ -35,7 +35,7 @@ demo: $(STAMP)
 # neither is possible it says so, and the browser tests skip (CI sets HYBRIDCAL_REQUIRE_BROWSER=1:
 # they fail there instead).
 $(CHROMIUM):
-	@skip() { echo "make: $$1: the browser tests (tests/browser) will be skipped"; exit 0; }; \
+	@skip() { echo "make: $$1: the browser tests (tests/e2e/browser) will be skipped"; exit 0; }; \
 	if [ "$$(id -u)" = 0 ]; then sudo=; \
 	elif command -v sudo >/dev/null 2>&1 && sudo -n true 2>/dev/null; then sudo="sudo -n"; \
 	else skip "$(CHROMIUM) is missing, and installing it needs root or passwordless sudo"; fi; \
@@ -51,7 +51,7 @@ test: $(STAMP) $(BROWSER)
 
 # Property tests with new random examples (the suite itself draws the same ones on every run).
 explore: $(STAMP)
-	HYBRIDCAL_HYPOTHESIS_PROFILE=explore $(BIN)/python -m pytest tests/supervisor
+	HYBRIDCAL_HYPOTHESIS_PROFILE=explore $(BIN)/python -m pytest tests/app/supervisor
 
 lint: $(STAMP)
 	$(BIN)/ruff check . && $(BIN)/ruff format --check .

@@ -1,10 +1,12 @@
 """Hardware adapters behind small interfaces, and their simulated versions.
 
-The service talks to three devices: the robot (joint readings, motion commands), the stereo
-camera (frame pairs) and the surgeon's handles (engaged + heartbeat). ``--sim`` uses the
-simulated hybrid robot (the seed's Table 1 truth for ``T_a``, ``T_b``), the simulated stereo rig
-rendering the chessboard through :mod:`calib_core.vision.render` (so tracking and capture run the
-real front end on real pixels), and simulated handles driven by the API.
+The service talks to three devices, each behind a protocol here: the robot (:class:`Robot`:
+joint readings, motion commands, stop), the stereo camera (:class:`Camera`: frame pairs) and the
+surgeon's handles (:class:`Handles`: engaged + heartbeat). ``--sim`` uses the simulated hybrid
+robot (the seed's Table 1 truth for ``T_a``, ``T_b``), the simulated stereo rig rendering the
+chessboard through :mod:`calib_core.vision.render` (so tracking and capture run the real front
+end on real pixels), and simulated handles driven by the API. Times are the runtime's ``clock``
+(``time.monotonic``, or the simulator's stepped time).
 
 A real camera is any :func:`calib_core.vision.tracking.open_source` spec. There is no driver for
 a physical SCORBOT controller in this build: without ``--sim`` the service refuses to start
@@ -15,7 +17,9 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -38,6 +42,36 @@ class HardwareError(RuntimeError):
     """A device cannot be used (not configured, not reachable)."""
 
 
+class Robot(Protocol):
+    """The hybrid robot's controller: joints in ``(q_serial (n,) rad or mm, q_parallel (3,) mm)``."""
+
+    def joints(self) -> tuple[Array, Array]: ...
+    def check_target(self, q_serial: Array, q_parallel: Array) -> None: ...  # InputError off limits
+    def command(self, q_serial: Array, q_parallel: Array) -> None: ...  # move there (straight joint path)
+    def stop(self) -> None: ...  # hold where it is, now
+    def at(self, q_serial: Array, q_parallel: Array) -> bool: ...
+    @property
+    def moving(self) -> bool: ...
+    def step(self, dt: float) -> None: ...  # a simulator's motion; a real controller moves by itself
+
+
+class Camera(Protocol):
+    """The stereo camera: ``camera`` its calibration, ``grab()`` the newest pair (None: no frames)."""
+
+    camera: StereoCamera
+    alive: bool
+
+    def grab(self) -> StereoFrame | None: ...
+
+
+class Handles(Protocol):
+    """The surgeon's handles: ``heartbeat()`` is ``(engaged, time)`` while the device reports, else None."""
+
+    engaged: bool
+
+    def heartbeat(self) -> tuple[bool, float] | None: ...
+
+
 class SimulatedRobot:
     """Joints that move toward a commanded target at bounded speed (rad/s, mm/s)."""
 
@@ -56,13 +90,21 @@ class SimulatedRobot:
         with self._lock:
             return self._q.copy(), self._p.copy()
 
+    def check_target(self, q_serial: Array, q_parallel: Array) -> None:
+        """Raise :class:`InputError` for joint values off the limits or the stroke."""
+        self.model.serial.check_limits(np.asarray(q_serial, float), label="q_serial")
+        self.model.parallel.check_stroke(np.asarray(q_parallel, float), label="q_parallel")
+
     def command(self, q_serial: Array, q_parallel: Array) -> None:
         """Move to the joint values (checked against limits and stroke: :class:`InputError`)."""
-        q, p = np.asarray(q_serial, float), np.asarray(q_parallel, float)
-        self.model.serial.check_limits(q, label="q_serial")
-        self.model.parallel.check_stroke(p, label="q_parallel")
+        self.check_target(q_serial, q_parallel)
         with self._lock:
-            self._target = (q.copy(), p.copy())
+            self._target = (np.array(q_serial, float), np.array(q_parallel, float))
+
+    def at(self, q_serial: Array, q_parallel: Array, *, tol: float = 1e-9) -> bool:
+        """Whether the joints are at ``(q_serial, q_parallel)`` (rad, mm; to ``tol``)."""
+        q, p = self.joints()
+        return bool(np.all(np.abs(q - q_serial) <= tol) and np.all(np.abs(p - q_parallel) <= tol))
 
     def stop(self) -> None:
         """Hold where it is (the supervisor left a mode that moves)."""
@@ -98,10 +140,17 @@ class SimulatedRobot:
 class SimulatedCamera:
     """The simulator's stereo rig looking at the simulated robot's chessboard."""
 
-    def __init__(self, robot: SimulatedRobot, camera: StereoCamera | None = None, *, seed: int = 3):
+    def __init__(
+        self,
+        robot: SimulatedRobot,
+        camera: StereoCamera | None = None,
+        *,
+        seed: int = 3,
+        clock: Callable[[], float] = time.monotonic,
+    ):
         from calib_core.vision.render import LiveRenderer
 
-        self.robot = robot
+        self.robot, self.clock = robot, clock
         self.camera = camera or default_stereo_camera()
         self.rows, self.cols = robot.model.pattern_rows, robot.model.pattern_cols
         self.square = float(np.linalg.norm(robot.model.pattern[1] - robot.model.pattern[0]))  # row-major grid
@@ -113,7 +162,7 @@ class SimulatedCamera:
     def grab(self) -> StereoFrame | None:
         if not self.alive:
             return None
-        t = time.monotonic()
+        t = self.clock()
         T = self.robot.true_platform_pose()
         w, h = self.camera.image_size
         if not visible(self.robot.model, T[None], self.view)[0]:
@@ -127,24 +176,28 @@ class SimulatedCamera:
 class SimulatedHandles:
     """The surgeon's two handles: engaged or not, and a heartbeat while the device is alive."""
 
-    def __init__(self) -> None:
+    def __init__(self, *, clock: Callable[[], float] = time.monotonic) -> None:
         self.engaged = False
         self.alive = True
+        self.clock = clock
 
     def heartbeat(self) -> tuple[bool, float] | None:
-        return (self.engaged, time.monotonic()) if self.alive else None
+        return (self.engaged, self.clock()) if self.alive else None
 
 
 @dataclass
 class Hardware:
-    robot: SimulatedRobot
-    camera: SimulatedCamera
-    handles: SimulatedHandles
+    robot: Robot
+    camera: Camera
+    handles: Handles
     simulated: bool
 
 
-def make_hardware(robot: HybridRobot, *, sim: bool, T_a: Array, T_b: Array) -> Hardware:
-    """The devices: the simulator with ``sim``; otherwise refuse (no physical driver in this build)."""
+def make_hardware(
+    robot: HybridRobot, *, sim: bool, T_a: Array, T_b: Array, clock: Callable[[], float] = time.monotonic
+) -> Hardware:
+    """The devices: the simulator with ``sim`` (``T_a``, ``T_b`` its truth); otherwise refuse (no
+    physical driver in this build)."""
     if not sim:
         raise HardwareError(
             "no robot driver is configured: this build drives the simulated robot only (start with --sim)"
@@ -152,4 +205,4 @@ def make_hardware(robot: HybridRobot, *, sim: bool, T_a: Array, T_b: Array) -> H
     if robot.pattern_rows is None or robot.pattern_cols is None:
         raise InputError("the robot description needs pattern rows and cols for the simulated camera")
     r = SimulatedRobot(robot, T_a, T_b)
-    return Hardware(r, SimulatedCamera(r), SimulatedHandles(), simulated=True)
+    return Hardware(r, SimulatedCamera(r, clock=clock), SimulatedHandles(clock=clock), simulated=True)

@@ -29,7 +29,7 @@ from app.hardware import Hardware, make_hardware, simulator_truth
 from app.numbers import finite_or_none
 from app.services.audit import AuditStore
 from app.settings import Settings
-from app.supervisor import AuditLog, CalibrationInForce, Event, Mode, Outcome, Supervisor, SupervisorConfig, Transition
+from app.supervisor import AuditLog, CalibrationInForce, Change, Event, Mode, Outcome, Supervisor, SupervisorConfig
 from app.tracking_worker import TrackingProcess, WorkerSpec, prioritise_this_thread
 from calib_core.formats import default_robot, default_robot_description, mean_position_error_mm
 from calib_core.robot import HybridRobot
@@ -69,7 +69,7 @@ class Runtime:
             robot=self.robot,
             audit=self._resume_audit(),
         )
-        self.supervisor.add_transition_listener(self._hold_outside_motion_modes)
+        self.supervisor.add_listener(self._stop_when_motion_stops)
         self._stop = threading.Event()
         self._first_frame = threading.Event()
         self._track_stats: deque = deque(maxlen=300)  # (receipt time, latency, valid, capture interval)
@@ -94,9 +94,10 @@ class Runtime:
                 "mode", mode=entry["to"], previous=entry["from"], reason=entry["reason"], event=entry["event"]
             )
 
-    def _hold_outside_motion_modes(self, t: Transition) -> None:
-        """Standby and fault hold the robot where it is, from the moment the mode changes."""
-        if t.mode in (Mode.STANDBY, Mode.FAULT):
+    def _stop_when_motion_stops(self, change: Change) -> None:
+        """Standby, fault, and a hold inside calibrating stop the robot where it is, from the
+        moment the supervisor decides it (inside its event)."""
+        if not change.motion_permitted:
             self.hardware.robot.stop()
 
     def activate(self, result: dict, *, activated_at: datetime, result_id: int, actor: str):

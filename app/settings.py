@@ -6,6 +6,7 @@ Everything binds to loopback by default; CORS is closed unless origins are liste
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -22,7 +23,12 @@ class Settings(BaseSettings):
     database_url: str | None = None  # e.g. postgresql+psycopg://user:pw@db/hybridcal (wins over db)
     sim: bool = False
     robot_id: str = "or-1"
-    tick_hz: float = Field(50.0, gt=0, le=1000)  # supervisor tick and tracking rate
+    tick_hz: float = Field(50.0, gt=0, le=1000)  # supervisor tick rate
+    # "stepped" (--sim only; the in-process tests): the simulator's robot, camera, tracking and
+    # supervisor advance together in fixed steps of their own clock, so no pose can go stale
+    # because the machine is busy; while the robot moves, up to ``stepped_speedup`` × real time.
+    clock: Literal["real", "stepped"] = "real"
+    stepped_speedup: float = Field(1.0, ge=1.0, le=20.0)
     cors_origins: list[str] = []
     max_upload_bytes: int = 16 * 1024 * 1024
     calibration_max_age_h: float = Field(12.0, gt=0)

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import common  # benchmarks/common.py (run as a script: its folder is on sys.path)
 
-sys.path[:0] = [str(common.ROOT), str(common.ROOT / "tests" / "service_process")]
+sys.path[:0] = [str(common.ROOT), str(common.ROOT / "tests" / "e2e" / "process")]
 
 from tests.browser.browser_support import VIEWPORT, launch, start_service, yield_cpu_to_the_robot  # noqa: E402
 

@@ -363,7 +363,7 @@ def render_markdown(res: dict) -> str:
         f"(from `Event.set()` in the main thread to the button thread seeing fault after its `estop()` "
         f"returned). Ratio flood / idle: p50 {ratio(b_flood, b_idle, 'p50_us'):.1f}×, "
         f"p99 {ratio(b_flood, b_idle, 'p99_us'):.1f}×. The e-stop never waits for a guard computation "
-        "(it logs the last evaluation's values; see tests/supervisor/test_concurrency.py for a 300 ms guard), "
+        "(it logs the last evaluation's values; see tests/app/supervisor/test_concurrency.py for a 300 ms guard), "
         "but in CPython it does wait for the GIL, i.e. up to a switch interval per runnable thread ahead of "
         "it: a hard real-time e-stop belongs in hardware or a separate process, with the supervisor "
         "recording it.",

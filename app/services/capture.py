@@ -2,15 +2,16 @@
 
 Only in ``calibrating`` (the robot moves on its own), one capture at a time. Any transition of
 the supervisor during a capture — even one back to ``calibrating`` — interrupts it: the capture
-was asked for before that hold, so it does not go on after it. The motion is commanded only
-after planning, once the mode is re-checked (the supervisor may hold the robot while a plan
-takes ~1 s).
+was asked for before that hold, so it does not go on after it. Inside ``calibrating`` the
+supervisor may *hold* the motion (stale tracking): the robot is stopped at once, and the capture
+waits and moves on by itself when the supervisor releases the hold. Every motion command goes
+through :meth:`Supervisor.command_motion`, so none is ever sent between a hold and its stop.
+Times are the runtime's clock (real, or the simulator's stepped time).
 """
 
 from __future__ import annotations
 
 import asyncio
-import time
 import uuid
 from pathlib import Path
 
@@ -30,8 +31,9 @@ from calib_core.vision.tracking import StereoFrame
 from . import planning
 from .sessions import SessionService
 
-MOVE_TIMEOUT_S = 30.0  # a planned pose is ~2–3 s of motion away
-POLL_S = 0.02
+MOVE_TIMEOUT_S = 30.0  # of motion: a planned pose is ~2–3 s away
+HOLD_LIMIT_S = 60.0  # held that long (tracking stale), the capture gives up: the technician should look
+POLL_S = 0.02  # real seconds between looks at the robot
 
 
 class CaptureService:
@@ -65,12 +67,12 @@ class CaptureService:
                 nxt = await run_in_threadpool(self._plan, session_id)
                 q_serial, q_parallel = nxt["q_serial"], nxt["q_parallel"]
             q, qp = np.asarray(q_serial, float), np.asarray(q_parallel, float)
-            # Planning took a while: the supervisor may have held the robot meanwhile. Never command
-            # a motion outside calibrating (the transition's own stop came before this command).
+            # Planning took a while: the supervisor may have held the robot meanwhile. A motion
+            # is commanded only if the mode is still the one entered (checked with the command).
             check_not_interrupted()
-            rt.hardware.robot.command(q, qp)
+            rt.hardware.robot.check_target(q, qp)  # off limits: the request's fault (422), before anything moves
             self.hub.publish("capture", session=session_id, state="moving", q_serial=q.tolist(), q_parallel=qp.tolist())
-            await self._wait_until_reached(check_not_interrupted)
+            await self._move(q, qp, entered, check_not_interrupted, session_id)
             self.hub.publish("capture", session=session_id, state="measuring")
             frame = await run_in_threadpool(rt.hardware.camera.grab)
             if frame is None:
@@ -87,19 +89,45 @@ class CaptureService:
             self.sessions, session_id, stereo=rt.stereo, current=rt.hardware.robot.joints(), tracked=rt.tracked_pose()
         )
 
-    async def _wait_until_reached(self, check_not_interrupted) -> None:
-        """Until the robot stands at its target; stops it (and raises) on an interruption or timeout."""
-        robot = self.runtime.hardware.robot
-        t0 = time.monotonic()
-        while robot.moving:
+    async def _move(
+        self, q: np.ndarray, qp: np.ndarray, entered: float, check_not_interrupted, session_id: str
+    ) -> None:
+        """Bring the robot to ``(q, qp)`` inside the calibrating mode entered at ``entered``:
+        while the supervisor holds the motion, wait (the robot is stopped); when it releases it,
+        command the target again. :class:`CaptureInterrupted` on a transition,
+        :class:`CaptureTimeout` after ``MOVE_TIMEOUT_S`` of motion or ``HOLD_LIMIT_S`` of holds."""
+        rt, sup, robot = self.runtime, self.runtime.supervisor, self.runtime.hardware.robot
+        moving_s = held_s = 0.0
+        commanded = False
+        last = rt.clock()
+        while not robot.at(q, qp):
             try:
                 check_not_interrupted()
             except CaptureInterrupted:
-                robot.stop()
+                robot.stop()  # standby and fault stopped it already; takeover must not inherit the target
                 raise
-            if time.monotonic() - t0 > MOVE_TIMEOUT_S:
-                robot.stop()
-                raise CaptureTimeout("the robot did not reach the pose in time")
+            now = rt.clock()
+            if sup.held:
+                held_s += now - last
+                if commanded:
+                    commanded = False
+                    self.hub.publish("capture", session=session_id, state="held", reason=sup.status()["reason"])
+                if held_s > HOLD_LIMIT_S:
+                    raise CaptureTimeout(f"the robot was held for {held_s:.0f} s (tracking stale): capture given up")
+            else:
+                moving_s += now - last
+                # Not yet commanded, or stopped by a hold that has ended. Refused when a hold or a
+                # transition came meanwhile: the next look says which.
+                if not robot.moving and sup.command_motion(
+                    lambda: robot.command(q, qp), mode=Mode.CALIBRATING, since=entered
+                ):
+                    if held_s > 0:
+                        self.hub.publish("capture", session=session_id, state="moving", resumed=True)
+                    commanded = True
+                if moving_s > MOVE_TIMEOUT_S:
+                    robot.stop()
+                    raise CaptureTimeout("the robot did not reach the pose in time")
+            last = now
             await asyncio.sleep(POLL_S)
 
     def _measure_and_store(self, session_id: str, frame: StereoFrame, q: np.ndarray, p: np.ndarray) -> dict:

@@ -8,7 +8,7 @@
 
 from .audit import AuditLog, verify
 from .regions import Box, Capsule, Margins, Mesh, Sphere, clearance, clip_motion
-from .supervisor import CalibrationInForce, Outcome, Supervisor, SupervisorConfig, Transition
+from .supervisor import CalibrationInForce, Change, Outcome, PoseAgeBudget, Supervisor, SupervisorConfig
 from .table import TABLE, Event, Mode, table_dot, table_json
 
 __all__ = [
@@ -17,15 +17,16 @@ __all__ = [
     "Box",
     "CalibrationInForce",
     "Capsule",
+    "Change",
     "Event",
     "Margins",
     "Mesh",
     "Mode",
     "Outcome",
+    "PoseAgeBudget",
     "Sphere",
     "Supervisor",
     "SupervisorConfig",
-    "Transition",
     "clearance",
     "clip_motion",
     "table_dot",

@@ -24,7 +24,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 
 import numpy as np
@@ -38,17 +38,67 @@ from .table import REQUESTS, TABLE, Event, Mode
 log = logging.getLogger(__name__)
 
 HIGH_PRIORITY_ALARMS = frozenset({"estop", "consistency_fault", "calibration_invalidated", "guard_lost"})
+MOTION_MODES = frozenset({Mode.CALIBRATING, Mode.ACTIVE, Mode.TELE_SURGICAL})
 
 
 @dataclass(frozen=True)
 class SupervisorConfig:
-    max_pose_age_s: float = 0.1  # tracked pose older than this is stale
+    max_pose_age_s: float = 0.1  # tracked pose older than this is stale (the service derives it: PoseAgeBudget)
+    fresh_frames_to_resume: int = 5  # after stale tracking, this many valid poses before it counts as fresh again
     heartbeat_timeout_s: float = 0.2  # handles silent longer than this are lost
     max_calibration_age_s: float = 12 * 3600.0
     max_calibration_error_mm: float = 0.5  # mean |t_c − t_m| after calibration
     consistency_tolerance_mm: float = 2.0  # camera vs kinematic platform position
     margins: Margins = field(default_factory=Margins)
     tool_offset_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)  # tool point, platform frame
+
+
+@dataclass(frozen=True)
+class PoseAgeBudget:
+    """How old the tracked pose may be before it counts as stale (``max_pose_age_s``), from the
+    tracking itself: a pose is up to one frame period old when the next is due, ``missed_frames``
+    more may be late or lost, the newest arrives ``latency_s`` after its capture (capture → the
+    supervisor, measured), and the tick that looks comes up to a tick period later. Seconds."""
+
+    frame_period_s: float
+    latency_s: float
+    tick_period_s: float
+    missed_frames: int = 1
+
+    MIN_LATENCY_S = 0.02  # a measured latency below this (an idle machine) is not a budget
+    MAX_LIMIT_S = 0.25  # above this a stale pose is too old to stop on (12 mm at the 50 mm/s limit)
+    LATENCY_MARGIN = 1.5  # on the measured 95th percentile
+
+    @property
+    def total_s(self) -> float:
+        """``(1 + missed_frames) · frame period + latency + tick period``."""
+        return (1 + self.missed_frames) * self.frame_period_s + self.latency_s + self.tick_period_s
+
+    @property
+    def limit_s(self) -> float:
+        """The pose-age limit: :attr:`total_s`, capped at :attr:`MAX_LIMIT_S`."""
+        return min(self.total_s, self.MAX_LIMIT_S)
+
+    @classmethod
+    def measured(
+        cls, *, frame_period_s: float, latencies_s, tick_period_s: float, missed_frames: int = 1
+    ) -> PoseAgeBudget:
+        """The budget with ``latency_s`` from measured capture → supervisor latencies (s): their
+        95th percentile times :attr:`LATENCY_MARGIN`, at least :attr:`MIN_LATENCY_S`."""
+        lat = np.asarray(latencies_s, float)
+        p95 = float(np.percentile(lat, 95)) if lat.size else 0.0
+        latency = max(cls.LATENCY_MARGIN * p95, cls.MIN_LATENCY_S)
+        return cls(frame_period_s, latency, tick_period_s, missed_frames)
+
+    def as_json(self) -> dict:
+        return {
+            "frame_period_ms": 1e3 * self.frame_period_s,
+            "missed_frames": self.missed_frames,
+            "latency_ms": 1e3 * self.latency_s,
+            "tick_period_ms": 1e3 * self.tick_period_s,
+            "limit_ms": 1e3 * self.limit_s,
+            "capped": self.total_s > self.MAX_LIMIT_S,
+        }
 
 
 @dataclass(frozen=True)
@@ -62,22 +112,36 @@ class CalibrationInForce:
 
 @dataclass
 class Alarm:
+    """An alarm kind, coalesced: raised again while unacknowledged, it counts and moves to the end."""
+
     name: str
     priority: str  # "high" or "medium"
-    time: float
-    reason: str
+    time: float  # the latest occurrence (supervisor clock, s)
+    reason: str  # the latest occurrence's
     acknowledged: bool = False
+    count: int = 1  # occurrences since it was first raised (unacknowledged)
+    first_time: float | None = None  # the first occurrence (None: ``time``)
+
+    def __post_init__(self):
+        if self.first_time is None:
+            self.first_time = self.time
 
 
 @dataclass(frozen=True)
-class Transition:
-    """A change of mode, as the transition listeners see it (supervisor clock, s)."""
+class Change:
+    """A change of mode or of the motion hold, as the listeners see it (supervisor clock, s)."""
 
     previous: Mode
     mode: Mode
+    held: bool  # motion held inside the mode (calibrating while tracking is stale)
     event: Event
     reason: str
     time: float
+
+    @property
+    def motion_permitted(self) -> bool:
+        """Whether the robot may move now (by itself or driven): calibrating, active or tele-surgical, not held."""
+        return self.mode in MOTION_MODES and not self.held
 
 
 @dataclass(frozen=True)
@@ -118,17 +182,19 @@ class Supervisor:
         self._calibration: CalibrationInForce | None = None
         self._regions: list[Region] = list(regions or [])
         self._last_guards: dict = {}
-        self._last_fresh: bool | None = None
+        self._tracking_ok: bool | None = None  # the tracking edge last reported (None: none yet)
+        self._frames_since_stale = 0  # valid poses observed since tracking went stale
+        self._held = False  # motion held inside the mode (a rule's ``hold``); a new mode starts released
         self._last_risk: str | None = None
         self._version = 0  # bumped by every change a guard depends on other than measurements
-        self._listeners: list[Callable[[Transition], None]] = []
+        self._listeners: list[Callable[[Change], None]] = []
 
-    def add_transition_listener(self, listener: Callable[[Transition], None]) -> None:
-        """Call ``listener(transition)`` on every change of mode, inside the event that makes it
-        (under the event lock, before the change is audited and the event returns): for what must
-        follow a mode at once, such as holding the robot on entering ``standby`` or ``fault``.
+    def add_listener(self, listener: Callable[[Change], None]) -> None:
+        """Call ``listener(change)`` on every change of mode or of the motion hold, inside the event
+        that makes it (under the event lock, before it is audited and the event returns): for what
+        must follow at once, such as stopping the robot when motion stops being permitted.
         A listener must be quick and must not call the supervisor; one that raises is logged and
-        the others still run (the transition stands)."""
+        the others still run (the change stands)."""
         self._listeners.append(listener)
 
     # ------------------------------------------------------------------------ observations
@@ -136,6 +202,16 @@ class Supervisor:
         """The tracked platform pose (None: the tracker lost it) and its capture time (clock)."""
         if T_camera_platform is not None:
             self._pose = (np.asarray(T_camera_platform, dtype=float), float(timestamp))
+            self._frames_since_stale += 1
+
+    def set_pose_age_limit(self, seconds: float) -> None:
+        """The tracked pose's age limit (s), derived by the service from the tracking's period and
+        measured latency (:class:`PoseAgeBudget`)."""
+        if not 0 < seconds < 1:
+            raise ValueError(f"a pose-age limit of {seconds} s is not a tracking budget")
+        with self._lock:
+            self.config = replace(self.config, max_pose_age_s=float(seconds))
+            self._version += 1
 
     def observe_joints(self, q_serial, q_parallel) -> None:
         self._joints = (np.asarray(q_serial, dtype=float), np.asarray(q_parallel, dtype=float))
@@ -248,6 +324,29 @@ class Supervisor:
         return self._calibration
 
     @property
+    def held(self) -> bool:
+        """Motion held inside the mode (calibrating while tracking is stale, until it is fresh again)."""
+        return self._held
+
+    @property
+    def motion_permitted(self) -> bool:
+        """Whether the robot may move now: calibrating, active or tele-surgical, and not held."""
+        return self._mode in MOTION_MODES and not self._held
+
+    def command_motion(self, command: Callable[[], None], *, mode: Mode, since: float | None = None) -> bool:
+        """Run ``command`` (a motion command to the robot) only if motion is permitted in ``mode``
+        (entered at ``since``, if given) now; False, and nothing run, otherwise.
+
+        Atomic with the supervisor's events: a hold or a transition comes either before (nothing is
+        commanded) or after (the listeners' stop follows the command) — never between the check
+        and the command. ``command`` must be quick and must not call the supervisor."""
+        with self._lock:
+            if self._mode is not mode or self._held or (since is not None and self._since != since):
+                return False
+            command()
+            return True
+
+    @property
     def last_guards(self) -> dict:
         """The guard values of the last evaluation (a tick's, at most one tick old), or ``{}``."""
         return self._last_guards
@@ -258,6 +357,7 @@ class Supervisor:
             "since": self._since,
             "reason": self._reason,
             "allowed": self.allowed(),
+            "held": self._held,
             "alarms": [a.__dict__.copy() for a in self.alarms if not a.acknowledged],
         }
 
@@ -343,19 +443,28 @@ class Supervisor:
             accepted, after, why = True, before, rule.reason
         if reason:
             why = f"{why} ({reason})" if why else reason
-        if after is not before:
-            self._mode, self._since, self._reason = after, now, why
-            self._version += 1
+        changed = after is not before
+        held = False if changed else self._held  # a new mode starts released
+        if not changed and accepted and rule.hold is not None:
+            held = rule.hold
+        alarm = None
+        if changed:
             alarm = rule.alarm if rule.kind == "transition" else (rule.alarm if failed else None)
-            if alarm:
-                priority = "high" if alarm in HIGH_PRIORITY_ALARMS else "medium"
-                self.alarms.append(Alarm(alarm, priority, now, why))
-            transition = Transition(before, after, event, why, now)
+        elif held and not self._held:  # a hold begins
+            alarm = rule.alarm
+        if alarm:
+            self._raise_alarm(alarm, now, why)
+        if changed:
+            self._mode, self._since, self._reason = after, now, why
+        if changed or held != self._held:
+            self._held = held
+            self._version += 1
+            change = Change(before, after, held, event, why, now)
             for listener in self._listeners:
                 try:
-                    listener(transition)
-                except Exception:  # the mode has changed whatever a listener does
-                    log.exception("transition listener %r failed on %s -> %s", listener, before, after)
+                    listener(change)
+                except Exception:  # the change stands whatever a listener does
+                    log.exception("listener %r failed on %s", listener, change)
         self.audit.append(
             time=datetime.fromtimestamp(self.wall_clock(), UTC).isoformat(),
             clock=now,
@@ -367,6 +476,18 @@ class Supervisor:
             guards=guards,
         )
         return Outcome(accepted, after, before, why, guards)
+
+    def _raise_alarm(self, name: str, now: float, why: str) -> None:
+        """Raise alarm ``name`` (lock held): an unacknowledged one of that kind counts the new
+        occurrence and moves to the end; acknowledged ones of that kind are dropped (the audit keeps
+        them), so the list holds at most one line per kind."""
+        for i, a in enumerate(self.alarms):
+            if a.name == name and not a.acknowledged:
+                a.count, a.time, a.reason = a.count + 1, now, why
+                self.alarms.append(self.alarms.pop(i))
+                return
+        priority = "high" if name in HIGH_PRIORITY_ALARMS else "medium"
+        self.alarms = [a for a in self.alarms if a.name != name] + [Alarm(name, priority, now, why)]
 
     def _log_only(self, event_label: str, actor: str, why: str) -> Outcome:
         """Log a request that is not an event of the table (unknown target, ``fault``) as refused."""
@@ -399,11 +520,16 @@ class Supervisor:
             beating = g["heartbeat_age_s"] is not None and g["heartbeat_age_s"] <= self.config.heartbeat_timeout_s
             ev = Event.HANDLES_RELEASED if beating else Event.HEARTBEAT_LOST
             out.append(self.handle(ev, actor="supervisor", guards=g))
+        # Tracking edges, with hysteresis on the way back: after a stale pose, fresh again only
+        # once several valid poses have arrived (one late frame must not make the robot jerk).
         fresh = g["tracking_fresh"]
-        if fresh != self._last_fresh:
-            self._last_fresh = fresh
-            ev = Event.TRACKING_FRESH if fresh else Event.TRACKING_STALE
-            out.append(self.handle(ev, actor="supervisor", guards=g))
+        if not fresh and self._tracking_ok is not False:
+            self._tracking_ok, self._frames_since_stale = False, 0
+            out.append(self.handle(Event.TRACKING_STALE, actor="supervisor", guards=g))
+        elif fresh and self._tracking_ok is not True:
+            if self._tracking_ok is None or self._frames_since_stale >= self.config.fresh_frames_to_resume:
+                self._tracking_ok = True
+                out.append(self.handle(Event.TRACKING_FRESH, actor="supervisor", guards=g))
         if g["risk"] != self._last_risk:
             self._last_risk = g["risk"]
             out.append(self.handle(Event.RISK_CHANGED, actor="supervisor", reason=f"risk {g['risk']}", guards=g))

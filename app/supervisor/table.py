@@ -76,16 +76,17 @@ class Rule:
     target: Mode | None = None  # for transitions
     guards: tuple[str, ...] = ()  # all must hold (transition: to take it)
     on_guard_failure: Mode | None = None  # "stay" rules that leave when a guard fails (active)
-    alarm: str | None = None  # raised when the rule is taken
+    alarm: str | None = None  # raised when the rule is taken (a hold: when it begins)
     reason: str = ""
+    hold: bool | None = None  # "stay" rules that hold (True) or release (False) motion inside the mode
 
 
 def _t(target: Mode, *, guards=(), alarm=None, reason="") -> Rule:
     return Rule("transition", target, tuple(guards), None, alarm, reason)
 
 
-def _stay(reason: str = "", *, guards=(), on_guard_failure=None, alarm=None) -> Rule:
-    return Rule("stay", None, tuple(guards), on_guard_failure, alarm, reason)
+def _stay(reason: str = "", *, guards=(), on_guard_failure=None, alarm=None, hold=None) -> Rule:
+    return Rule("stay", None, tuple(guards), on_guard_failure, alarm, reason, hold)
 
 
 def _reject(reason: str) -> Rule:
@@ -163,15 +164,26 @@ ROWS: dict[Event, dict[Mode, Rule]] = {
         F: _stay("the handles' heartbeat was lost"),
     },
     # Losing a guard of active: standby with an alarm. During calibration the robot moves by
-    # itself too: stale tracking stops it.
+    # itself too: stale tracking holds it inside the mode, and fresh tracking (several frames)
+    # lets the procedure go on by itself.
     E.TRACKING_STALE: {
         S: _stay("the tracked platform pose is stale"),
-        C: _t(S, alarm="tracking_stale", reason=HOLD + "the tracked platform pose is stale"),
+        C: _stay(
+            HOLD + "the tracked platform pose is stale; the calibration goes on once tracking is fresh again",
+            hold=True,
+            alarm="tracking_stale",
+        ),
         A: _t(S, alarm="tracking_stale", reason=HOLD + "the tracked platform pose is stale"),
         T: _stay("the tracked platform pose is stale"),
         F: _stay("the tracked platform pose is stale"),
     },
-    E.TRACKING_FRESH: {m: _stay("tracking is fresh") for m in (S, C, A, T, F)},
+    E.TRACKING_FRESH: {
+        S: _stay("tracking is fresh"),
+        C: _stay("tracking is fresh: the calibration's motion may go on", hold=False),
+        A: _stay("tracking is fresh"),
+        T: _stay("tracking is fresh"),
+        F: _stay("tracking is fresh"),
+    },
     # While active, every tick and risk change re-checks all guards; elsewhere they only record.
     E.RISK_CHANGED: {
         S: _stay(),
@@ -232,6 +244,10 @@ def _rule_text(r: Rule) -> str:
         text += f" if {' and '.join(r.guards)}"
     if r.on_guard_failure is not None:
         text += f", else → {r.on_guard_failure.value}"
+    if r.hold is True:
+        text += ", holds motion"
+    elif r.hold is False:
+        text += ", releases motion"
     if r.alarm:
         text += f" (alarm {r.alarm})"
     return text

@@ -24,7 +24,7 @@ Method (inverse mapping, so every output pixel is computed exactly once):
 Exactness: the corners found by ``cv2.findChessboardCornersSB`` in these images agree with
 ``StereoCamera.project`` of the true corners to ≈ 0.05 px RMS (0.2 px max, the detector's own
 limit at the outer corners) without noise, and to ≈ 0.04 px RMS after ``cv2.cornerSubPix``
-(tests/vision/test_render.py); the pixel → board mapping itself is exact to ~1e-4 px.
+(tests/calib_core/vision/test_render.py); the pixel → board mapping itself is exact to ~1e-4 px.
 The remaining approximations (the pre-filter's width is constant over the board while the scale
 varies by a few per cent with depth and distortion) only change the blur, never a position.
 """

@@ -1,0 +1,60 @@
+"""Stepped time for the simulator: robot, camera, tracking and supervisor advance together.
+
+With ``Settings.clock = "stepped"`` (``--sim`` only; what the in-process tests run) the runtime
+does not track in a process of its own against the wall clock. One thread advances a
+:class:`SteppedClock` by a fixed tick (1 / ``tick_hz``), moves the simulated robot by that tick,
+renders and tracks a camera frame whenever one is due (every 1 / ``TRACK_HZ`` of stepped time,
+through the real front end), and ticks the supervisor. A pose is delivered with the time of its
+frame and no latency. Time passes only as the steps are computed: on a busy machine the
+simulation slows down instead of going stale, so a test of the supervisor's logic does not
+depend on the machine's load. Real-time margins (pose age, latency, rates) are judged by the
+benchmarks on the real-time path.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+
+from calib_core.robot import HybridRobot
+from calib_core.vision.tracking import TrackedPose, Tracker
+
+
+class SteppedClock:
+    """A monotonic clock (s) that moves only when :meth:`advance` is called; it starts at
+    ``time.monotonic()``, so its readings look like the real clock's."""
+
+    def __init__(self, start: float | None = None):
+        self._t = time.monotonic() if start is None else float(start)
+        self._lock = threading.Lock()
+
+    def __call__(self) -> float:
+        return self._t
+
+    def advance(self, dt: float) -> float:
+        """Move on by ``dt`` s; the new time."""
+        with self._lock:
+            self._t += dt
+            return self._t
+
+
+class InProcessTracking:
+    """Tracking of the simulated camera's frames in the stepping thread: :meth:`frame` grabs a
+    pair, tracks it with :class:`calib_core.vision.tracking.Tracker` and hands the pose (stamped
+    with the frame's time) to ``on_pose``. ``alive`` False: the camera delivers nothing."""
+
+    def __init__(self, camera, robot: HybridRobot, on_pose: Callable[[TrackedPose], None]):
+        self.camera, self.on_pose = camera, on_pose
+        self.tracker = Tracker(camera.camera, robot.pattern, robot.pattern_rows, robot.pattern_cols)
+        self.frame_seconds: list[float] = []  # recent processing times (real s), for the status endpoint
+        self.ended = False
+
+    def frame(self) -> None:
+        t0 = time.perf_counter()
+        frame = self.camera.grab()
+        if frame is None:  # a dead camera: no pose, tracking goes stale
+            return
+        pose = self.tracker.process(frame)
+        self.frame_seconds = [*self.frame_seconds[-99:], time.perf_counter() - t0]
+        self.on_pose(pose)

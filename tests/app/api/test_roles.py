@@ -1,0 +1,261 @@
+"""The role matrix (contract §6, ``app.auth.PERMISSIONS``) and authentication.
+
+Every mutating endpoint is mapped to the action it must check (``MUTATIONS``); the expected
+answer for every role comes from ``PERMISSIONS`` itself: the success status when the role may,
+403 naming the action and the roles that may otherwise. Two actions have the same roles
+(``mode`` and ``takeover``; ``read`` and ``estop``), so a further test empties one action's
+roles (a change to the table, not a mock) and requires that exactly that action's endpoints refuse.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import pytest
+
+from app.auth import PERMISSIONS, ROLES
+
+from .service_support import API, Service, simulated_poses
+
+EMPTY_SESSION = "00000000-0000-0000-0000-000000000000"
+
+
+@dataclass(frozen=True)
+class Mutation:
+    """One mutating endpoint: the action it must check, how to call it, what success looks like.
+
+    ``setup(svc)`` prepares what the call needs (as admin) and returns the path; ``body`` is its
+    JSON; ``cleanup(svc)`` brings the service back to standby without regions afterwards."""
+
+    action: str
+    method: str
+    success: int
+    setup: Callable[[Service], str]
+    body: dict | None = None
+    cleanup: Callable[[Service], None] = lambda svc: None
+
+    def send(self, svc: Service, path: str, headers: dict):
+        return svc.client.request(self.method, API + path, headers=headers, json=self.body)
+
+
+def _pose_in_scratch(svc: Service) -> str:
+    sid = svc.state["scratch"]
+    r = svc.post(f"/calibrations/{sid}/poses", json=simulated_poses(12)[0])
+    assert r.status_code == 201, r.text
+    return f"/calibrations/{sid}/poses/{r.json()['index']}"
+
+
+def _region(svc: Service) -> int:
+    r = svc.post("/regions", json=FAR_REGION)
+    assert r.status_code == 201, r.text
+    return r.json()["id"]
+
+
+def _delete_all_regions(svc: Service) -> None:
+    for reg in svc.get("/regions").json():
+        assert svc.delete(f"/regions/{reg['id']}").status_code == 204
+
+
+def _in_mode(svc: Service, how: str, mode: str) -> None:
+    r = svc.post(how)
+    assert r.status_code == 200 and r.json()["mode"] == mode, r.text
+
+
+def _then(f, path: str):
+    def setup(svc: Service) -> str:
+        f(svc)
+        return path
+
+    return setup
+
+
+FAR_REGION = {"name": "far", "kind": "sphere", "params": {"centre": [0, 0, 9000], "radius": 1}}
+STANDBY = Service.to_standby
+
+
+def _solvable(suffix: str) -> Callable[[Service], str]:
+    return lambda s: f"/calibrations/{s.state['solvable']}{suffix}"
+
+
+MUTATIONS: dict[tuple[str, str], Mutation] = {
+    ("POST", "/mode/estop"): Mutation("estop", "POST", 200, lambda s: "/mode/estop", cleanup=STANDBY),
+    ("POST", "/mode"): Mutation("mode", "POST", 200, lambda s: "/mode", {"target": "standby"}),
+    ("POST", "/mode/takeover"): Mutation("takeover", "POST", 200, lambda s: "/mode/takeover", cleanup=STANDBY),
+    ("POST", "/mode/release"): Mutation(
+        "takeover",
+        "POST",
+        200,
+        _then(lambda s: _in_mode(s, "/mode/takeover", "tele_surgical"), "/mode/release"),
+        cleanup=STANDBY,
+    ),
+    ("POST", "/mode/reset"): Mutation(
+        "reset", "POST", 200, _then(lambda s: _in_mode(s, "/mode/estop", "fault"), "/mode/reset"), cleanup=STANDBY
+    ),
+    ("POST", "/alarms/acknowledge"): Mutation("acknowledge", "POST", 200, lambda s: "/alarms/acknowledge"),
+    ("POST", "/calibrations"): Mutation("calibrate", "POST", 201, lambda s: "/calibrations"),
+    ("DELETE", "/calibrations/{sid}"): Mutation(
+        "calibrate", "DELETE", 204, lambda s: f"/calibrations/{s.new_session()}"
+    ),
+    ("POST", "/calibrations/{sid}/poses"): Mutation(
+        "calibrate", "POST", 201, lambda s: f"/calibrations/{s.state['scratch']}/poses", simulated_poses(12)[1]
+    ),
+    ("PATCH", "/calibrations/{sid}/poses/{index}"): Mutation(
+        "calibrate", "PATCH", 200, _pose_in_scratch, {"excluded": True}
+    ),
+    ("DELETE", "/calibrations/{sid}/poses/{index}"): Mutation("calibrate", "DELETE", 204, _pose_in_scratch),
+    ("POST", "/calibrations/{sid}/solve"): Mutation("calibrate", "POST", 200, _solvable("/solve")),
+    ("POST", "/calibrations/{sid}/activate"): Mutation("calibrate", "POST", 200, _solvable("/activate")),
+    # In standby a capture refuses with 409 before it moves anything: the role check passed.
+    ("POST", "/calibrations/{sid}/capture"): Mutation("calibrate", "POST", 409, _solvable("/capture")),
+    # Any reader may choose what the shared 3D scene shows; without a viewer (tests) it is 409.
+    ("PUT", "/viewer/selection"): Mutation(
+        "view", "PUT", 409, lambda s: "/viewer/selection", {"session": EMPTY_SESSION, "index": 0}
+    ),
+    ("DELETE", "/viewer/selection"): Mutation("view", "DELETE", 204, lambda s: "/viewer/selection"),
+    ("POST", "/regions"): Mutation(
+        "regions", "POST", 201, lambda s: "/regions", FAR_REGION, cleanup=_delete_all_regions
+    ),
+    ("DELETE", "/regions/{rid}"): Mutation(
+        "regions", "DELETE", 204, lambda s: f"/regions/{_region(s)}", cleanup=_delete_all_regions
+    ),
+}
+
+
+def _run(svc: Service, m: Mutation, role: str, permissions_change: Callable[[], object] = lambda: None):
+    """Set up as admin, send as ``role`` (with the table changed only for the send), clean up."""
+    path = m.setup(svc)
+    with pytest.MonkeyPatch.context() as mp:
+        permissions_change(mp)
+        r = m.send(svc, path, svc.auth(role))
+    if r.status_code < 300:
+        m.cleanup(svc)
+    else:
+        svc.to_standby()
+        _delete_all_regions(svc)
+    return r
+
+
+@pytest.fixture(scope="module")
+def svc(service) -> Service:
+    """The module's service with a scratch session and a solved one (activate needs a result)."""
+    service.state = {"scratch": service.new_session(), "solvable": service.new_session(simulated_poses(12))}
+    r = service.post(f"/calibrations/{service.state['solvable']}/solve")
+    assert r.status_code == 200, r.text
+    return service
+
+
+def _route_key(path: str) -> str:
+    return path.removeprefix(API)
+
+
+def test_every_mutating_route_is_in_the_matrix_and_every_action_is_exercised(svc):
+    routes = {(m, _route_key(path)) for m, path in svc.operations() if m != "GET"}
+    assert routes == set(MUTATIONS), f"unmapped: {routes - set(MUTATIONS)}, stale: {set(MUTATIONS) - routes}"
+    actions = {m.action for m in MUTATIONS.values()}
+    assert actions <= set(PERMISSIONS)
+    assert actions == set(PERMISSIONS) - {"read"}, "every mutating action of the table has an endpoint"
+
+
+@pytest.mark.parametrize("role", ROLES)
+@pytest.mark.parametrize("endpoint", list(MUTATIONS), ids=" ".join)
+def test_role_matrix(svc, endpoint, role):
+    m = MUTATIONS[endpoint]
+    r = _run(svc, m, role, lambda mp: None)
+    if role in PERMISSIONS[m.action]:
+        assert r.status_code == m.success, f"{role} on {endpoint}: {r.status_code} {r.text}"
+    else:
+        assert r.status_code == 403, f"{role} on {endpoint}: {r.status_code} {r.text}"
+        needs = ", ".join(sorted(PERMISSIONS[m.action]))
+        assert r.json()["detail"] == f"role '{role}' may not {m.action.replace('_', ' ')} (needs {needs})"
+
+
+def _get_paths(svc: Service) -> list[str]:
+    sid = svc.state["solvable"]
+    rid = _region(svc)
+    values = {"sid": sid, "index": "0", "rid": str(rid)}
+    out = []
+    for method, path in svc.operations():
+        if method == "GET" and path != API + "/health":
+            out.append(re.sub(r"{(\w+)}", lambda mm: values[mm.group(1)], path))
+    return out
+
+
+@pytest.mark.parametrize("role", ROLES)
+def test_every_get_is_open_to_every_role_that_may_read(svc, role):
+    assert role in PERMISSIONS["read"]
+    try:
+        paths = _get_paths(svc)
+        assert len(paths) >= 15
+        for path in paths:
+            r = svc.client.get(path, headers=svc.auth(role))
+            assert r.status_code == 200, f"{role} GET {path}: {r.status_code} {r.text[:300]}"
+    finally:
+        _delete_all_regions(svc)
+
+
+def test_estop_is_accepted_from_every_role(svc):
+    assert PERMISSIONS["estop"] == frozenset(ROLES)
+    for role in ROLES:
+        r = svc.post("/mode/estop", role=role)
+        assert r.status_code == 200 and r.json()["mode"] == "fault"
+        recent = svc.get("/audit", params={"offset": svc.get("/audit").json()["total"] - 10}).json()["entries"]
+        assert any(e["event"] == "estop" and e["actor"] == svc.actor(role) and e["to"] == "fault" for e in recent)
+        svc.to_standby()
+
+
+@pytest.mark.parametrize("action", sorted(PERMISSIONS))
+def test_each_endpoint_checks_its_own_action(svc, action):
+    """With the roles of ``action`` emptied in the table (for the request only), the endpoints
+    mapped to it refuse even admin (403 naming the action); the others still let admin through.
+    ``read`` is every GET's action: emptied, every GET refuses and no mutation is affected."""
+    problems = []
+    for endpoint, m in MUTATIONS.items():
+        r = _run(svc, m, "admin", lambda mp: mp.setitem(PERMISSIONS, action, frozenset()))
+        if m.action == action and (r.status_code != 403 or f"may not {action}" not in r.json()["detail"]):
+            problems.append(f"{' '.join(endpoint)} does not check '{action}': {r.status_code} {r.text[:150]}")
+        if m.action != action and r.status_code != m.success:
+            problems.append(f"{' '.join(endpoint)} with '{action}' emptied: {r.status_code} {r.text[:150]}")
+    if action == "read":
+        paths = _get_paths(svc)
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setitem(PERMISSIONS, "read", frozenset())
+            codes = {path: svc.client.get(path, headers=svc.auth("admin")).status_code for path in paths}
+        _delete_all_regions(svc)
+        problems += [f"GET {path} with 'read' emptied: {code}" for path, code in codes.items() if code != 403]
+    assert not problems, "\n".join(problems)
+
+
+# ------------------------------------------------------------------------------------- 401
+def _all_paths(svc: Service) -> list[tuple[str, str]]:
+    values = {"sid": EMPTY_SESSION, "index": "0", "rid": "1"}
+    out = []
+    for method, path in svc.operations():
+        if path != API + "/health":
+            out.append((method, re.sub(r"{(\w+)}", lambda mm: values[mm.group(1)], path)))
+    return out
+
+
+BAD_AUTH = {
+    "no header": lambda tok: {},
+    "empty bearer": lambda tok: {"Authorization": "Bearer "},
+    "no scheme": lambda tok: {"Authorization": tok},
+    "basic scheme": lambda tok: {"Authorization": "Basic dXNlcjpwYXNz"},
+    "token with trailing junk": lambda tok: {"Authorization": f"Bearer {tok} x"},
+    "wrong token": lambda tok: {"Authorization": "Bearer hc_" + "A" * 43},
+    "oversized token": lambda tok: {"Authorization": "Bearer " + "A" * 5000},
+}
+
+
+@pytest.mark.parametrize("how", list(BAD_AUTH))
+def test_401_on_every_endpoint_but_health(svc, how):
+    mode = svc.mode()
+    paths = _all_paths(svc)
+    assert len(paths) >= 30
+    for method, path in paths:
+        r = svc.client.request(method, path, headers=BAD_AUTH[how](svc.tokens["admin"]))
+        assert r.status_code == 401, f"{how}: {method} {path} answered {r.status_code} {r.text[:200]}"
+        assert r.headers.get("www-authenticate") == "Bearer"
+    assert svc.mode() == mode  # nothing happened (an unauthenticated e-stop included)
+    assert svc.client.get(API + "/health", headers=BAD_AUTH[how](svc.tokens["admin"])).status_code == 200
