@@ -5,19 +5,38 @@ the GIL with request handlers and solves, and a pose could go stale because a ha
 Here it runs alone. On the simulator the worker renders the board from the joint values the
 service publishes in shared memory (the true ``T_a``, ``T_b`` are the simulator's); capture times
 are ``time.monotonic()``, which is one clock for every process on the machine (CLOCK_MONOTONIC).
+
+No lock, event or semaphore is shared between the two processes: a process killed while it held
+one (a signal to the whole process group ends the worker first) leaves the other blocked for
+ever. What they share instead cannot block either side:
+
+- the joints: a shared array written under a sequence lock (the reader retries a torn read);
+- the poses: a pipe from the worker (the parent reads it to EOF: the worker ended);
+- the stop: a pipe from the parent, closed to stop the worker; the worker also ends when its
+  parent is gone (that pipe at EOF, a send failing, the parent pid changing).
+
+Shutdown belongs to the parent: the worker ignores SIGINT (a terminal's Ctrl-C reaches the whole
+group); SIGTERM ends it, and the parent tolerates the worker ending at any moment.
 """
 
 from __future__ import annotations
 
+import ctypes
+import logging
 import multiprocessing as mp
+import multiprocessing.connection
 import os
+import signal
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from calib_core.vision.tracking import TrackedPose
+
+log = logging.getLogger("hybridcal")
 
 
 @dataclass(frozen=True)
@@ -46,7 +65,41 @@ def prioritise_this_thread() -> bool:
         return False
 
 
-def _worker(spec: WorkerSpec, joints, alive, conn, stop) -> None:  # pragma: no cover - runs in the child
+# --------------------------------------------------------------------------- the joints
+def _write_joints(buf, values: np.ndarray) -> None:
+    """Seqlock write (one writer at a time): ``buf[0]`` is odd while ``buf[1:]`` changes."""
+    view = np.frombuffer(buf, dtype=np.float64)
+    seq = view[0]
+    view[0] = seq + 1.0
+    view[1:] = values
+    view[0] = seq + 2.0
+
+
+def _read_joints(buf, tries: int = 100) -> np.ndarray | None:
+    """Seqlock read: a copy of ``buf[1:]`` that no write overlapped, None if every try was torn.
+
+    Never blocks: the writer holds nothing the reader waits for. (Plain stores and loads: on x86
+    they keep their order; elsewhere a torn read that slipped through would mix two joint vectors
+    one tick apart, for one simulated frame.)"""
+    view = np.frombuffer(buf, dtype=np.float64)
+    for _ in range(tries):
+        before = view[0]
+        if int(before) % 2 == 0:
+            q = view[1:].copy()
+            if view[0] == before:
+                return q
+        time.sleep(0)  # let the writer finish
+    return None
+
+
+# --------------------------------------------------------------------------- the worker
+def _worker(spec: WorkerSpec, parent: int, joints, alive, poses, control) -> None:  # pragma: no cover - child
+    """The worker's loop: read the joints, render, track, send; until stopped or orphaned."""
+    # SIGINT was blocked when this process was spawned (the mask is inherited): ignore it for
+    # good, then unblock; a pending one is dropped. SIGTERM keeps its default: it ends us.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
     import cv2
 
     prioritise_this_thread()  # the worker's one thread
@@ -55,7 +108,7 @@ def _worker(spec: WorkerSpec, joints, alive, conn, stop) -> None:  # pragma: no 
     from calib_core.simulate import SimulationConfig, visible
     from calib_core.vision.camera import default_stereo_camera
     from calib_core.vision.render import LiveRenderer
-    from calib_core.vision.tracking import Tracker
+    from calib_core.vision.tracking import StereoFrame, Tracker
 
     robot = parse_robot(spec.robot_description)
     T_a, T_b = np.asarray(spec.T_a), np.asarray(spec.T_b)
@@ -67,12 +120,15 @@ def _worker(spec: WorkerSpec, joints, alive, conn, stop) -> None:  # pragma: no 
     w, h = camera.image_size
     blank = np.full((h, w), 40, np.uint8)
     period = 1.0 / spec.rate_hz
-    from calib_core.vision.tracking import StereoFrame
+    q = _read_joints(joints)  # published before the spawn
+    if q is None:
+        q = np.zeros(len(joints) - 1)
 
-    while not stop.is_set():
+    while os.getppid() == parent:  # reparented: the service is gone
         t0 = time.monotonic()
         if alive.value:
-            q = np.frombuffer(joints.get_obj(), dtype=np.float64).copy()
+            fresh = _read_joints(joints)
+            q = q if fresh is None else fresh  # torn on every try (cannot last): the last joints
             qs, qp = q[: spec.n_serial], q[spec.n_serial :]
             T = robot.forward(qs, qp, T_a, T_b)
             t = time.monotonic()
@@ -81,42 +137,72 @@ def _worker(spec: WorkerSpec, joints, alive, conn, stop) -> None:  # pragma: no 
             else:
                 left, right = blank, blank
             tp = tracker.process(StereoFrame(left, right, t))
-            conn.send(
-                (tp.timestamp, tp.valid, None if tp.T_camera_platform is None else tp.T_camera_platform.tolist(),
-                 tp.status, tp.reason, tp.method, time.monotonic() - t0)
-            )  # fmt: skip
-        stop.wait(max(period - (time.monotonic() - t0), 0.0))
-    conn.close()
+            try:
+                poses.send(
+                    (tp.timestamp, tp.valid, None if tp.T_camera_platform is None else tp.T_camera_platform.tolist(),
+                     tp.status, tp.reason, tp.method, time.monotonic() - t0)
+                )  # fmt: skip
+            except OSError:  # the service closed its end or is gone
+                return
+        # Sleep out the period; any message on the control pipe, or its EOF, is the stop.
+        if control.poll(max(period - (time.monotonic() - t0), 0.0)):
+            return
 
 
 class TrackingProcess:
-    """The parent's side: start the worker, publish joints, receive poses (``on_pose`` callback)."""
+    """The parent's side: start the worker, publish joints, receive poses (``on_pose`` callback).
 
-    def __init__(self, spec: WorkerSpec, on_pose):
+    ``stop`` is bounded (the worker is killed if it does not end by itself) and safe at any moment:
+    before ``start``, twice, or after the worker died. ``ended`` says the worker is gone."""
+
+    STOP_TIMEOUT_S = 0.5  # for the worker to end by itself (it polls every frame, 33 ms) before it is killed
+
+    def __init__(self, spec: WorkerSpec, on_pose: Callable[[TrackedPose], None]):
         ctx = mp.get_context("spawn")  # no fork of a process with threads and open files
-        self._joints = ctx.Array("d", spec.n_serial + 3)
-        self._alive = ctx.Value("b", 1)
-        self._stop = ctx.Event()
-        parent, child = ctx.Pipe(duplex=False)
-        self._conn = parent
+        # Raw shared memory, no lock: [sequence, q_serial..., q_parallel...] (see _write_joints).
+        self._joints = ctx.RawArray(ctypes.c_double, 1 + spec.n_serial + 3)
+        self._alive = ctx.RawValue(ctypes.c_bool, True)
+        self._write_lock = threading.Lock()  # this process's writers (start, the tick); never shared
+        self._poses, self._poses_child = ctx.Pipe(duplex=False)  # worker -> service
+        self._control_child, self._control = ctx.Pipe(duplex=False)  # service -> worker
         self._proc = ctx.Process(
             target=_worker,
-            args=(spec, self._joints, self._alive, child, self._stop),
+            args=(spec, os.getpid(), self._joints, self._alive, self._poses_child, self._control_child),
             name="hybridcal-tracking",
             daemon=True,
         )
         self.on_pose = on_pose
         self.frame_seconds: list[float] = []  # recent processing times, for the status endpoint
+        self.ended = False  # the worker's pose pipe reached EOF: it exited, was killed or never started
+        self._stopping = False
+        self._lifecycle = threading.Lock()  # start and stop from different threads: one at a time
         self._thread = threading.Thread(target=self._receive, name="hybridcal-tracking-rx", daemon=True)
 
     def start(self, q_serial, q_parallel) -> None:
+        """Spawn the worker (returns at once; its first pose comes ~2 s later, on ``on_pose``)."""
         self.publish_joints(q_serial, q_parallel)
-        self._proc.start()
-        self._thread.start()
+        with self._lifecycle:
+            if self._stopping:
+                return
+            # The worker must never see a SIGINT: block it in this thread while spawning (the
+            # child inherits the mask and ignores SIGINT before unblocking it). The process's
+            # other threads still take a SIGINT meant for the service.
+            mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+            try:
+                self._proc.start()
+            except OSError as exc:  # the child died before it read its start-up data (a signal to the group)
+                log.warning("the tracking process did not start: %s", exc)
+            finally:
+                signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+                # Only the worker may hold the ends it uses: our copies would hide its EOF from us.
+                self._poses_child.close()
+                self._control_child.close()
+            self._thread.start()
 
     def publish_joints(self, q_serial, q_parallel) -> None:
-        with self._joints.get_lock():
-            self._joints[:] = [*map(float, q_serial), *map(float, q_parallel)]
+        values = np.array([*map(float, q_serial), *map(float, q_parallel)])
+        with self._write_lock:
+            _write_joints(self._joints, values)
 
     @property
     def alive(self) -> bool:
@@ -124,25 +210,42 @@ class TrackingProcess:
 
     @alive.setter
     def alive(self, value: bool) -> None:
-        self._alive.value = 1 if value else 0
+        self._alive.value = bool(value)
 
     def _receive(self) -> None:
         prioritise_this_thread()
-        while True:
-            try:
-                ts, valid, T, status, reason, method, seconds = self._conn.recv()  # blocks without the GIL
-            except (EOFError, OSError):
-                return
-            self.frame_seconds = [*self.frame_seconds[-99:], seconds]
-            pose = TrackedPose(ts, valid, None if T is None else np.asarray(T), None, status, reason, method)
-            self.on_pose(pose)
+        try:
+            while True:
+                try:
+                    ts, valid, T, status, reason, method, seconds = self._poses.recv()  # blocks without the GIL
+                except (EOFError, OSError):
+                    return
+                self.frame_seconds = [*self.frame_seconds[-99:], seconds]
+                pose = TrackedPose(ts, valid, None if T is None else np.asarray(T), None, status, reason, method)
+                self.on_pose(pose)
+        finally:
+            self.ended = True
+            if not self._stopping:
+                mp.connection.wait([self._proc.sentinel], timeout=0.5)  # its exit code, if it is one already
+                code = self._proc.exitcode
+                how = f"killed by {signal.Signals(-code).name}" if code and code < 0 else f"exit code {code}"
+                log.warning("the tracking process ended (%s): tracking stays stale", how)
 
     def stop(self) -> None:
-        self._stop.set()
-        if self._proc.pid is None:  # never started
-            return
-        self._proc.join(timeout=5)
-        if self._proc.is_alive():
-            self._proc.kill()
-        self._conn.close()
-        self._thread.join(timeout=2)
+        """Stop the worker: close its control pipe, give it ``STOP_TIMEOUT_S`` to end, else kill it;
+        reap it, then end the receiver (its pipe is at EOF once the worker is gone). ~1.5 s at worst."""
+        with self._lifecycle:
+            self._stopping = True
+            self._control.close()  # the worker's poll() sees EOF: it returns; also fine if it is dead
+            if self._proc.pid is None:  # never started
+                self._poses.close()
+                return
+            # Before its first frame the worker is still importing and cannot hear the stop: no
+            # wait. Killing it is always safe: it holds nothing this process could wait on.
+            self._proc.join(self.STOP_TIMEOUT_S if self.frame_seconds else 0.0)
+            if self._proc.exitcode is None:
+                self._proc.kill()
+                self._proc.join(self.STOP_TIMEOUT_S)
+            self._thread.join(timeout=self.STOP_TIMEOUT_S)
+            if not self._thread.is_alive():  # closing an fd another thread reads from would race
+                self._poses.close()
