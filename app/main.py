@@ -11,6 +11,7 @@ import asyncio
 import gc
 import logging
 import sys
+from collections.abc import Callable
 from contextlib import asynccontextmanager
 from pathlib import Path
 
@@ -79,8 +80,12 @@ class BodyLimit:
         await send({"type": "http.response.body", "body": body})
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
+def create_app(settings: Settings | None = None, *, stop_requested: Callable[[], bool] | None = None) -> FastAPI:
+    """The service. ``stop_requested`` (the server's "a signal came": ``hybridcal serve`` passes
+    uvicorn's ``should_exit``) lets the start-up end early: uvicorn waits for the lifespan's
+    start-up to finish before it acts on a signal."""
     settings = settings or Settings()
+    should_stop = stop_requested or (lambda: False)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -95,12 +100,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.capture_lock = asyncio.Lock()
         viewer = None
         try:
-            if settings.viewer_port:
+            if settings.viewer_port and not should_stop():
                 from app.viewer import Viewer
 
                 viewer = Viewer(runtime, settings.host, settings.viewer_port)
             app.state.viewer = viewer
-            runtime.start()
+            # Off the event loop (it waits seconds for the first tracked frame), and abandoned as
+            # soon as a stop is requested.
+            await asyncio.to_thread(runtime.start, should_stop=should_stop)
             # Latency, not throughput, is what the safety loop needs from this process: hand the GIL
             # over every 2 ms (default 5) so the tick and the tracking receiver are never queued
             # long behind a request; and move everything built at start-up out of the cyclic
@@ -110,10 +117,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             gc.freeze()
             yield
         finally:
-            runtime.stop()
-            if viewer is not None:
-                viewer.stop()
-            db.close()
+            # Each step is bounded, and runs even if the one before failed: the process must end.
+            for step in (runtime.stop, viewer.stop if viewer is not None else None, db.close):
+                try:
+                    if step is not None:
+                        step()
+                except Exception:
+                    log.exception("shutdown: %s failed", getattr(step, "__qualname__", step))
 
     app = FastAPI(
         title="hybridcal",

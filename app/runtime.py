@@ -19,6 +19,7 @@ import logging
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from datetime import UTC, datetime
 
 import numpy as np
@@ -102,6 +103,7 @@ class Runtime:
         self.reload_regions()
         self._load_calibration_in_force()
         self._stop = threading.Event()
+        self._lifecycle = threading.Lock()  # start's last step against stop
         self._first_frame = threading.Event()
         self._track_stats: deque = deque(maxlen=300)  # (receipt time, latency, valid, capture interval)
         self._last_failure: tuple | None = None
@@ -166,22 +168,55 @@ class Runtime:
         return self.supervisor.calibration
 
     # ------------------------------------------------------------------------------ loops
-    def start(self, *, first_pose_timeout_s: float = 60.0) -> None:
-        """Start tracking and ticking; return once the first tracked frame arrived (the worker
-        imports, builds its renderer's caches: ~2 s), so the service comes up seeing the robot."""
+    STOP_JOIN_S = 0.5  # for the tick thread (a tick is ~1 ms; an audit commit, tens) to end when stopped
+
+    def start(self, *, first_pose_timeout_s: float = 60.0, should_stop: Callable[[], bool] = lambda: False) -> bool:
+        """Start tracking, warm the camera, wait for the first tracked frame, then start ticking,
+        so that the service comes up seeing the robot (the worker imports and builds its
+        renderer's caches: ~2 s). Blocks the calling thread (the service's lifespan calls it in
+        a worker thread); abandons the wait and returns False, not ticking, as soon as
+        ``should_stop()`` or :meth:`stop` says so. A worker that ends before its first frame, or
+        no frame within ``first_pose_timeout_s``, is logged; the ticks start anyway (tracking stale)."""
+
+        def stopping() -> bool:
+            return self._stop.is_set() or should_stop()
+
+        if stopping():
+            return False
         self._tracking.start(*self.hardware.robot.joints())
-        self.hardware.camera.grab()  # builds the renderer's caches (~1 s) for captures
-        if not self._first_frame.wait(first_pose_timeout_s):
-            log.warning("no tracked frame within %.0f s of starting: tracking stays stale", first_pose_timeout_s)
-        t = threading.Thread(target=self._tick_loop, name="hybridcal-tick", daemon=True)
-        t.start()
-        self._threads.append(t)
+        # The renderer's caches for captures (~1 s): in a daemon thread, so a stop need not wait.
+        warm = threading.Thread(target=self.hardware.camera.grab, name="hybridcal-camera-warm-up", daemon=True)
+        warm.start()
+        deadline = time.monotonic() + first_pose_timeout_s
+        while not self._first_frame.is_set():
+            if stopping():
+                return False
+            if self._tracking.ended:
+                log.warning("the tracking process ended before its first frame: tracking stays stale")
+                break
+            if time.monotonic() > deadline:
+                log.warning("no tracked frame within %.0f s of starting: tracking stays stale", first_pose_timeout_s)
+                break
+            self._first_frame.wait(0.05)
+        while warm.is_alive():
+            if stopping():
+                return False
+            warm.join(0.05)
+        with self._lifecycle:  # not after (or during) stop: the thread would never be joined
+            if self._stop.is_set():
+                return False
+            t = threading.Thread(target=self._tick_loop, name="hybridcal-tick", daemon=True)
+            t.start()
+            self._threads.append(t)
+        return True
 
     def stop(self) -> None:
-        self._stop.set()
-        for t in self._threads:
-            t.join(timeout=5)
-        self._threads.clear()
+        """Stop ticking and tracking; bounded (~1 s at worst), safe before, during or after ``start``."""
+        with self._lifecycle:
+            self._stop.set()
+            threads, self._threads = self._threads, []
+        for t in threads:
+            t.join(timeout=self.STOP_JOIN_S)
         self._tracking.stop()
 
     def tracked_pose(self, max_age_s: float = 0.2):
