@@ -32,7 +32,21 @@ def _settings(args: argparse.Namespace):
         raise InputError(f"bad setting {'.'.join(map(str, e['loc']))}: {e['msg']}") from None
 
 
+GRACEFUL_SHUTDOWN_S = 2  # for requests in flight; then the lifespan's stop (~3 s at worst): under 5 s
+
+
 def _cmd_serve(args: argparse.Namespace) -> int:
+    """Run the service until SIGINT or SIGTERM (to the process or its group), then stop it within 5 s.
+
+    Until the server runs, a signal ends the process as it ends any program (no KeyboardInterrupt
+    traceback from an import). Then the server shuts down gracefully and the process ends *by
+    that signal* (systemd counts that as a clean stop; a shell shows 128 + signal)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)  # SIGTERM's is already the default
+    import asyncio
+    import logging
+
     import uvicorn
 
     from app.hardware import HardwareError
@@ -63,7 +77,41 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         f"(OpenAPI: /docs), 3D viewer on http://{settings.host}:{settings.viewer_port}/"
         f"{' (simulated robot and camera)' if settings.sim else ''}\n"
     )
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, workers=1, log_level="warning")
+    server: uvicorn.Server | None = None
+    app = create_app(settings, stop_requested=lambda: server is not None and server.should_exit)
+    config = uvicorn.Config(
+        app,
+        host=settings.host,
+        port=settings.port,
+        workers=1,
+        log_level="warning",
+        timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S,  # an open request or stream cannot hold the stop
+    )
+    server = uvicorn.Server(config)
+    caught: list[int] = []
+
+    def on_signal(signum: int, frame) -> None:
+        # Only flags (a signal handler must not take locks). uvicorn puts its own handler in place
+        # while it serves, and afterwards re-raises the signals it caught on this one.
+        caught.append(signum)
+        server.handle_exit(signum, frame)
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, on_signal)
+
+    async def serve() -> None:
+        await server.serve()
+        if caught:
+            # Stopped and closed (runtime, viewer, database): end here, by the signal. asyncio's
+            # teardown would wait for the threads of handlers still running (a solve), unbounded.
+            logging.shutdown()
+            sys.stdout.flush()
+            sys.stderr.flush()
+            signal.signal(caught[0], signal.SIG_DFL)
+            signal.raise_signal(caught[0])
+
+    with asyncio.Runner(loop_factory=config.get_loop_factory()) as runner:
+        runner.run(serve())
     return 0
 
 
