@@ -535,7 +535,11 @@ def delete_region(rid: Id, request: Request, _: Annotated[Principal, Depends(req
 @router.websocket("/events")
 async def events(ws: WebSocket):
     """Live events. Authenticate with ``Authorization: Bearer`` or ``?token=`` (browsers cannot set
-    headers on a WebSocket). The first message is the current mode."""
+    headers on a WebSocket). The first message is the current mode.
+
+    Waits on the next event and on the client at once: the handler ends as soon as the client goes
+    away or the server shuts down (uvicorn then delivers a disconnect), even when no event comes;
+    otherwise an idle stream would hold the server's shutdown until its graceful timeout."""
     token = ws.query_params.get("token") or ""
     h = ws.headers.get("authorization", "")
     if h.lower().startswith("bearer "):
@@ -547,10 +551,16 @@ async def events(ws: WebSocket):
     await ws.accept()
     hub = ws.app.state.hub
     sid, queue = hub.subscribe()
+    gone = asyncio.ensure_future(_until_disconnect(ws))
+    nxt: asyncio.Future | None = None
     try:
         await ws.send_json({"type": "hello", "role": principal.role, "mode": ws.app.state.runtime.mode_status()})
         while True:
-            msg = await queue.get()
+            nxt = asyncio.ensure_future(queue.get())
+            await asyncio.wait((nxt, gone), return_when=asyncio.FIRST_COMPLETED)
+            if gone.done():
+                return
+            msg = nxt.result()
             dropped = hub.take_dropped(sid)
             if dropped:
                 await ws.send_json({"type": "dropped", "count": dropped})
@@ -559,3 +569,15 @@ async def events(ws: WebSocket):
         pass
     finally:
         hub.unsubscribe(sid)
+        for task in (nxt, gone):
+            if task is not None:
+                task.cancel()
+
+
+async def _until_disconnect(ws: WebSocket) -> None:
+    """Read (and ignore) what the client sends, until the connection closes."""
+    try:
+        while (await ws.receive())["type"] != "websocket.disconnect":
+            pass
+    except (WebSocketDisconnect, RuntimeError):  # already closed
+        pass
