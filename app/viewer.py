@@ -780,11 +780,23 @@ class Viewer:
                 deadline = now
             self._stop.wait(max(deadline - now, 0.0))
 
+    LOOP_STOP_S = 0.5  # for our frame loop (a frame is a few ms) to end
+    SERVER_STOP_S = 1.0  # for viser's own stop
+
     def stop(self) -> None:
+        """Stop the frame loop and the viser server, within ~1.5 s however the browsers behave.
+
+        viser's ``stop`` can take 6 s (it joins its server thread for 1 s, then again for 5 s while
+        connected browsers are torn down): it runs in a daemon thread that is given
+        ``SERVER_STOP_S``; viser's threads are daemons, a straggler does not hold the process."""
         self._stop.set()
         if self._thread is not None:
-            self._thread.join(timeout=2)
-        self.server.stop()
+            self._thread.join(timeout=self.LOOP_STOP_S)
+        stopper = threading.Thread(target=self.server.stop, name="hybridcal-viewer-stop", daemon=True)
+        stopper.start()
+        stopper.join(timeout=self.SERVER_STOP_S)
+        if stopper.is_alive():
+            log.warning("the 3D viewer's server did not stop within %.0f s: left to the exit", self.SERVER_STOP_S)
 
 
 def _md_escape(text: str) -> str:
