@@ -90,6 +90,20 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     server = uvicorn.Server(config)
     caught: list[int] = []
 
+    def cancelled_at_shutdown(record: logging.LogRecord) -> bool:
+        # uvicorn logs the requests it cancels after the graceful timeout with a traceback of the
+        # CancelledError it raised itself: one line says it.
+        if record.exc_info and isinstance(record.exc_info[1], asyncio.CancelledError) and server.should_exit:
+            record.msg, record.args, record.exc_info, record.exc_text = (
+                "a request still running after the %d s graceful timeout was cancelled",
+                (GRACEFUL_SHUTDOWN_S,),
+                None,
+                None,
+            )
+        return True
+
+    logging.getLogger("uvicorn.error").addFilter(cancelled_at_shutdown)
+
     def on_signal(signum: int, frame) -> None:
         # Only flags (a signal handler must not take locks). uvicorn puts its own handler in place
         # while it serves, and afterwards re-raises the signals it caught on this one.
