@@ -31,6 +31,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from multiprocessing import resource_tracker
 
 import numpy as np
 
@@ -186,12 +187,16 @@ class TrackingProcess:
                 return
             # The worker must never see a SIGINT: block it in this thread while spawning (the
             # child inherits the mask and ignores SIGINT before unblocking it). The process's
-            # other threads still take a SIGINT meant for the service.
+            # other threads still take a SIGINT meant for the service. The resource tracker is
+            # launched first: launching it unblocks SIGINT in the calling thread.
+            resource_tracker.ensure_running()
             mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
             try:
                 self._proc.start()
             except OSError as exc:  # the child died before it read its start-up data (a signal to the group)
                 log.warning("the tracking process did not start: %s", exc)
+                self.ended = True
+                return
             finally:
                 signal.pthread_sigmask(signal.SIG_SETMASK, mask)
                 # Only the worker may hold the ends it uses: our copies would hide its EOF from us.
