@@ -24,7 +24,6 @@ from __future__ import annotations
 import ctypes
 import logging
 import multiprocessing as mp
-import multiprocessing.connection
 import os
 import signal
 import threading
@@ -231,7 +230,7 @@ class TrackingProcess:
         finally:
             self.ended = True
             if not self._stopping:
-                mp.connection.wait([self._proc.sentinel], timeout=0.5)  # its exit code, if it is one already
+                self._proc.join(0.5)  # reaped: its exit code says how it ended
                 code = self._proc.exitcode
                 how = f"killed by {signal.Signals(-code).name}" if code and code < 0 else f"exit code {code}"
                 log.warning("the tracking process ended (%s): tracking stays stale", how)
