@@ -32,7 +32,8 @@ def _settings(args: argparse.Namespace):
         raise InputError(f"bad setting {'.'.join(map(str, e['loc']))}: {e['msg']}") from None
 
 
-GRACEFUL_SHUTDOWN_S = 2  # for requests in flight; then the lifespan's stop (~3 s at worst): under 5 s
+# For requests in flight; then the lifespan's stop: ticks 0.5 s, tracking 1 s, viewer 1 s at worst: under 5 s.
+GRACEFUL_SHUTDOWN_S = 2
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:

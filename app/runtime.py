@@ -211,7 +211,7 @@ class Runtime:
         return True
 
     def stop(self) -> None:
-        """Stop ticking and tracking; bounded (~1 s at worst), safe before, during or after ``start``."""
+        """Stop ticking and tracking; bounded (~1.5 s at worst), safe before, during or after ``start``."""
         with self._lifecycle:
             self._stop.set()
             threads, self._threads = self._threads, []

@@ -156,6 +156,7 @@ class TrackingProcess:
     before ``start``, twice, or after the worker died. ``ended`` says the worker is gone."""
 
     STOP_TIMEOUT_S = 0.5  # for the worker to end by itself (it polls every frame, 33 ms) before it is killed
+    REAP_TIMEOUT_S = 0.2  # after SIGKILL: reaped in milliseconds (more only if the kernel is stuck)
 
     def __init__(self, spec: WorkerSpec, on_pose: Callable[[TrackedPose], None]):
         ctx = mp.get_context("spawn")  # no fork of a process with threads and open files
@@ -237,7 +238,7 @@ class TrackingProcess:
 
     def stop(self) -> None:
         """Stop the worker: close its control pipe, give it ``STOP_TIMEOUT_S`` to end, else kill it;
-        reap it, then end the receiver (its pipe is at EOF once the worker is gone). ~1.5 s at worst."""
+        reap it, then end the receiver (its pipe is at EOF once the worker is gone). ~1 s at worst."""
         with self._lifecycle:
             self._stopping = True
             self._control.close()  # the worker's poll() sees EOF: it returns; also fine if it is dead
@@ -249,7 +250,7 @@ class TrackingProcess:
             self._proc.join(self.STOP_TIMEOUT_S if self.frame_seconds else 0.0)
             if self._proc.exitcode is None:
                 self._proc.kill()
-                self._proc.join(self.STOP_TIMEOUT_S)
-            self._thread.join(timeout=self.STOP_TIMEOUT_S)
+                self._proc.join(self.REAP_TIMEOUT_S)
+            self._thread.join(timeout=self.REAP_TIMEOUT_S)  # its pipe is at EOF now
             if not self._thread.is_alive():  # closing an fd another thread reads from would race
                 self._poses.close()

@@ -781,10 +781,10 @@ class Viewer:
             self._stop.wait(max(deadline - now, 0.0))
 
     LOOP_STOP_S = 0.5  # for our frame loop (a frame is a few ms) to end
-    SERVER_STOP_S = 1.0  # for viser's own stop
+    SERVER_STOP_S = 0.5  # for viser's own stop (~0.1 s; 0.5 s observed under GIL contention)
 
     def stop(self) -> None:
-        """Stop the frame loop and the viser server, within ~1.5 s however the browsers behave.
+        """Stop the frame loop and the viser server, within ~1 s however the browsers behave.
 
         viser's ``stop`` can take 6 s (it joins its server thread for 1 s, then again for 5 s while
         connected browsers are torn down): it runs in a daemon thread that is given
