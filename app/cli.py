@@ -42,9 +42,21 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     Until the server runs, a signal ends the process as it ends any program (no KeyboardInterrupt
     traceback from an import). Then the server shuts down gracefully and the process ends *by
     that signal* (systemd counts that as a clean stop; a shell shows 128 + signal)."""
+    import os
     import signal
 
-    signal.signal(signal.SIGINT, signal.SIG_DFL)  # SIGTERM's is already the default
+    def end_by(signum: int) -> None:
+        """End the process as ``signum``'s default action does. PID 1 (a container without an
+        init) is spared default actions by the kernel: then exit with 128 + signum."""
+        signal.signal(signum, signal.SIG_DFL)
+        signal.raise_signal(signum)
+        os._exit(128 + signum)
+
+    # Until the server runs there is nothing to stop: a signal ends the process at once. (Neither
+    # Python's KeyboardInterrupt, a traceback from whatever import it hit, nor SIG_DFL, which PID 1
+    # would ignore.) No locks, no flush here: it may interrupt anything.
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda signum, _frame: end_by(signum))
     import asyncio
     import logging
 
@@ -122,8 +134,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
             logging.shutdown()
             sys.stdout.flush()
             sys.stderr.flush()
-            signal.signal(caught[0], signal.SIG_DFL)
-            signal.raise_signal(caught[0])
+            end_by(caught[0])
 
     with asyncio.Runner(loop_factory=config.get_loop_factory()) as runner:
         runner.run(serve())
