@@ -1,17 +1,22 @@
 """The running robot: hardware, tracking, the safety supervisor's tick loop, and their persistence.
 
-Started by the service's lifespan:
+Started by the service's lifespan, on one of two clocks:
 
-- *tracking*, in its own process (:mod:`app.tracking_worker`): grab a stereo pair, track the
-  platform through the real front end, hand the pose and its capture time to the supervisor.
-  A dead camera simply stops the poses: the supervisor sees them go stale.
-- *tick*, a thread: move the (simulated) robot, feed joints and the handles' heartbeat to the supervisor,
-  call :meth:`Supervisor.tick`, and publish the tool's clearance at 10 Hz.
+- real time (the product): *tracking* in its own process (:mod:`app.tracking_worker`) grabs a
+  stereo pair, tracks the platform through the real front end and hands the pose and its capture
+  time to the supervisor (a dead camera simply stops the poses: the supervisor sees them go
+  stale); *tick*, a thread, moves the (simulated) robot, feeds joints and the handles' heartbeat
+  to the supervisor, calls :meth:`Supervisor.tick`, and publishes the tool's clearance at 10 Hz;
+- stepped time (``Settings.clock = "stepped"``, the simulator only: :mod:`app.stepped`): one
+  thread does the same in fixed steps of a clock of its own, tracking in the same thread.
 
-Every audit entry is written to the database inside the supervisor's event (the sink runs before
-the event returns), so an acknowledged mode change is on disk. On start the log is resumed from
-the database and its chain verified; the supervisor always starts in ``standby``. Entering
-``standby`` or ``fault`` holds the robot where it is (a transition listener, inside the event).
+The pose-age limit is the tracking's own budget (:class:`~app.supervisor.PoseAgeBudget`): its
+frame period, one missed frame, the tick, and the latency measured over the first second of
+frames. Every audit entry is written to the database inside the supervisor's event (the sink
+runs before the event returns), so an acknowledged mode change is on disk. On start the log is
+resumed from the database and its chain verified; the supervisor always starts in ``standby``.
+Whenever motion stops being permitted (standby, fault, a hold inside calibrating) a listener
+stops the robot inside the supervisor's event.
 """
 
 from __future__ import annotations
@@ -30,7 +35,18 @@ from app.hardware import Hardware, make_hardware, simulator_truth
 from app.numbers import finite_or_none
 from app.services.audit import AuditStore
 from app.settings import Settings
-from app.supervisor import AuditLog, CalibrationInForce, Change, Event, Mode, Outcome, Supervisor, SupervisorConfig
+from app.stepped import InProcessTracking, SteppedClock
+from app.supervisor import (
+    AuditLog,
+    CalibrationInForce,
+    Change,
+    Event,
+    Mode,
+    Outcome,
+    PoseAgeBudget,
+    Supervisor,
+    SupervisorConfig,
+)
 from app.tracking_worker import TrackingProcess, WorkerSpec, prioritise_this_thread
 from calib_core.formats import default_robot, default_robot_description, mean_position_error_mm
 from calib_core.robot import HybridRobot
@@ -40,6 +56,8 @@ log = logging.getLogger("hybridcal")
 
 TRACK_HZ = 30.0
 TOOL_EVENT_HZ = 10.0
+BUDGET_SKIP_FRAMES = 5  # the first frames' latency is the start-up's, not the tracking's
+BUDGET_FRAMES = 30  # then one second of frames measures the latency of the pose-age budget
 
 
 class Runtime:
@@ -51,31 +69,46 @@ class Runtime:
         self.robot_description = default_robot_description()
         self.robot: HybridRobot = default_robot()
         T_a_true, T_b_true = simulator_truth()
-        self.hardware: Hardware = make_hardware(self.robot, sim=settings.sim, T_a=T_a_true, T_b=T_b_true)
+        self.stepped = settings.sim and settings.clock == "stepped"
+        self.clock: Callable[[], float] = SteppedClock() if self.stepped else time.monotonic
+        self.hardware: Hardware = make_hardware(
+            self.robot, sim=settings.sim, T_a=T_a_true, T_b=T_b_true, clock=self.clock
+        )
         self.stereo = self.hardware.camera.camera
         self.last_track: TrackedPose | None = None
-        self._tracking = TrackingProcess(
-            WorkerSpec(self.robot_description, T_a_true.tolist(), T_b_true.tolist(), self.robot.serial.dof, TRACK_HZ),
-            self._observe_track,
-        )
+        if self.stepped:
+            self._tracking = InProcessTracking(self.hardware.camera, self.robot, self._observe_track)
+        else:
+            spec = WorkerSpec(
+                self.robot_description, T_a_true.tolist(), T_b_true.tolist(), self.robot.serial.dof, TRACK_HZ
+            )
+            self._tracking = TrackingProcess(spec, self._observe_track)
         self.audit_verification = None
         self._status: tuple[float, int, dict] | None = None  # GET /mode snapshot: (time, version, status)
         self._status_version = 0
+        # Until the latency is measured, the budget with the least latency; stepped time has none.
+        self.pose_age_budget: PoseAgeBudget | None = None
+        initial = PoseAgeBudget(1.0 / TRACK_HZ, PoseAgeBudget.MIN_LATENCY_S, 1.0 / settings.tick_hz)
         self.supervisor = Supervisor(
             SupervisorConfig(
+                max_pose_age_s=initial.limit_s,
                 max_calibration_age_s=settings.calibration_max_age_h * 3600.0,
                 max_calibration_error_mm=settings.calibration_max_error_mm,
                 tool_offset_mm=tuple(float(v) for v in self.robot.tool_point),
             ),
             robot=self.robot,
+            clock=self.clock,
             audit=self._resume_audit(),
         )
+        if self.stepped:
+            self.pose_age_budget = initial
         self.supervisor.add_listener(self._stop_when_motion_stops)
         self._stop = threading.Event()
         self._lifecycle = threading.Lock()  # start's last step against stop
         self._first_frame = threading.Event()
         self._track_stats: deque = deque(maxlen=300)  # (receipt time, latency, valid, capture interval)
         self._last_failure: tuple | None = None
+        self._last_tool_event = -1e9
         self._threads: list[threading.Thread] = []
 
     # ------------------------------------------------------------------------- persistence
@@ -148,6 +181,9 @@ class Runtime:
 
         if stopping():
             return False
+        if self.stepped:  # the first frame and tick here: the service comes up seeing the robot
+            self._step(1.0 / self.settings.tick_hz, frame=True)
+            return self._start_thread(self._stepped_loop, "hybridcal-stepped")
         self._tracking.start(*self.hardware.robot.joints())
         # The renderer's caches for captures (~1 s): in a daemon thread, so a stop need not wait.
         warm = threading.Thread(target=self.hardware.camera.grab, name="hybridcal-camera-warm-up", daemon=True)
@@ -167,10 +203,13 @@ class Runtime:
             if stopping():
                 return False
             warm.join(0.05)
+        return self._start_thread(self._tick_loop, "hybridcal-tick")
+
+    def _start_thread(self, target: Callable[[], None], name: str) -> bool:
         with self._lifecycle:  # not after (or during) stop: the thread would never be joined
             if self._stop.is_set():
                 return False
-            t = threading.Thread(target=self._tick_loop, name="hybridcal-tick", daemon=True)
+            t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
             self._threads.append(t)
         return True
@@ -187,12 +226,12 @@ class Runtime:
     def tracked_pose(self, max_age_s: float = 0.2):
         """The last valid tracked platform pose (4, 4) if it is recent, else None."""
         tp = self.last_track
-        if tp is None or not tp.valid or time.monotonic() - tp.timestamp > max_age_s:
+        if tp is None or not tp.valid or self.clock() - tp.timestamp > max_age_s:
             return None
         return tp.T_camera_platform
 
     def _observe_track(self, tp: TrackedPose) -> None:
-        now = time.monotonic()
+        now = self.clock()
         prev = self.last_track
         self._track_stats.append(
             (now, now - tp.timestamp, tp.valid, None if prev is None else tp.timestamp - prev.timestamp)
@@ -204,29 +243,79 @@ class Runtime:
         self.supervisor.observe_pose(tp.T_camera_platform if tp.valid else None, tp.timestamp)
 
     def _tick_loop(self) -> None:
+        """Real time: a tick every 1 / ``tick_hz`` s; the tracking process runs by itself."""
         prioritise_this_thread()
         period = 1.0 / self.settings.tick_hz
-        last, last_tool = time.monotonic(), 0.0
+        last = time.monotonic()
         while not self._stop.is_set():
             now = time.monotonic()
-            try:
-                self.hardware.robot.step(now - last)
-                q, p = self.hardware.robot.joints()
-                self._tracking.publish_joints(q, p)
-                self._tracking.alive = self.hardware.camera.alive
-                self.supervisor.observe_joints(q, p)
-                beat = self.hardware.handles.heartbeat()
-                if beat is not None:
-                    self.supervisor.observe_handles(*beat)
-                self.supervisor.tick()
-                self.mode_status()  # refresh the snapshot GET /mode answers from
-                if now - last_tool >= 1.0 / TOOL_EVENT_HZ:
-                    last_tool = now
-                    self.hub.publish("tool", **self.tool_status())
-            except Exception:
-                log.exception("supervisor tick failed")
+            q, p = self.hardware.robot.joints()
+            self._tracking.publish_joints(q, p)
+            self._tracking.alive = self.hardware.camera.alive
+            self._step(now - last)
             last = now
             self._stop.wait(max(period - (time.monotonic() - now), 0.0))
+
+    def _stepped_loop(self) -> None:
+        """Stepped time: advance the clock a tick at a time, a frame whenever one is due; paced to
+        real time while the robot stands, up to ``stepped_speedup`` × real time while it moves,
+        and slower whenever the machine cannot keep up (time then simply passes slower)."""
+        dt, frame_period = 1.0 / self.settings.tick_hz, 1.0 / TRACK_HZ
+        next_frame = self.clock() + frame_period
+        due = time.monotonic()
+        while not self._stop.is_set():
+            frame = self.clock() + dt >= next_frame
+            if frame:
+                next_frame += frame_period
+            self._step(dt, frame=frame)
+            due += dt / (self.settings.stepped_speedup if self.hardware.robot.moving else 1.0)
+            wait = due - time.monotonic()
+            if wait < -0.25:  # far behind (a busy machine): go on from now, no burst to catch up
+                due = time.monotonic()
+            self._stop.wait(max(wait, 0.0))
+
+    def _step(self, dt: float, *, frame: bool = False) -> None:
+        """One tick of ``dt`` s: (stepped time: advance the clock and, with ``frame``, track one);
+        move the robot, feed the supervisor, tick it, refresh the status, publish the tool."""
+        try:
+            if self.stepped:
+                self.clock.advance(dt)
+            self.hardware.robot.step(dt)
+            if frame:
+                self._tracking.frame()
+            q, p = self.hardware.robot.joints()
+            self.supervisor.observe_joints(q, p)
+            beat = self.hardware.handles.heartbeat()
+            if beat is not None:
+                self.supervisor.observe_handles(*beat)
+            self.supervisor.tick()
+            self.mode_status()  # refresh the snapshot GET /mode answers from
+            now = self.clock()
+            if now - self._last_tool_event >= 1.0 / TOOL_EVENT_HZ:
+                self._last_tool_event = now
+                self.hub.publish("tool", **self.tool_status())
+            if self.pose_age_budget is None:
+                self._measure_pose_age_budget()
+        except Exception:
+            log.exception("supervisor tick failed")
+
+    def _measure_pose_age_budget(self) -> None:
+        """Once a second of frames has come in: the pose-age limit from their measured latency."""
+        stats = list(self._track_stats)[BUDGET_SKIP_FRAMES:]
+        if len(stats) < BUDGET_FRAMES:
+            return
+        budget = PoseAgeBudget.measured(
+            frame_period_s=1.0 / TRACK_HZ, latencies_s=[s[1] for s in stats], tick_period_s=1.0 / self.settings.tick_hz
+        )
+        self.pose_age_budget = budget
+        self.supervisor.set_pose_age_limit(budget.limit_s)
+        log.info("pose-age limit %.0f ms (%s)", 1e3 * budget.limit_s, budget.as_json())
+        if budget.total_s > budget.MAX_LIMIT_S:
+            log.warning(
+                "tracking latency %.0f ms does not fit the safety budget: the pose-age limit is capped at %.0f ms",
+                1e3 * budget.latency_s,
+                1e3 * budget.MAX_LIMIT_S,
+            )
 
     # ----------------------------------------------------------------------------- status
     def robot_status(self) -> dict:
@@ -286,8 +375,10 @@ class Runtime:
             "invalid": int(sum(not s[2] for s in stats)),
             "last_failure": None
             if fail is None
-            else {"age_s": time.monotonic() - fail[0], "status": fail[1], "reason": fail[2]},
+            else {"age_s": self.clock() - fail[0], "status": fail[1], "reason": fail[2]},
             "max_pose_age_ms": 1e3 * self.supervisor.config.max_pose_age_s,
+            "pose_age_budget": None if self.pose_age_budget is None else self.pose_age_budget.as_json(),
+            "clock": "stepped" if self.stepped else "real",
         }
 
     def mode_status(self) -> dict:
@@ -308,15 +399,18 @@ class Runtime:
     def _compute_status(self) -> dict:
         sup = self.supervisor
         st = sup.status()
-        since_wall = time.time() - (sup.clock() - st["since"])
+        now_wall, now = time.time(), sup.clock()
+
+        def wall(t: float) -> str:  # a supervisor time as the wall clock's, ISO
+            return datetime.fromtimestamp(now_wall - (now - t), UTC).isoformat()
+
         return {
             "mode": st["mode"],
-            "since": datetime.fromtimestamp(since_wall, UTC).isoformat(),
+            "since": wall(st["since"]),
             "reason": st["reason"],
             "allowed": st["allowed"],
-            "alarms": [
-                {**a, "time": datetime.fromtimestamp(time.time() - (sup.clock() - a["time"]), UTC).isoformat()}
-                for a in st["alarms"]
-            ],
+            "held": st["held"],
+            "hold_reason": st["hold_reason"],
+            "alarms": [{**a, "time": wall(a["time"]), "first_time": wall(a["first_time"])} for a in st["alarms"]],
             "handles_engaged": bool(self.hardware.handles.engaged),
         }

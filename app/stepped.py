@@ -50,6 +50,9 @@ class InProcessTracking:
         self.frame_seconds: list[float] = []  # recent processing times (real s), for the status endpoint
         self.ended = False
 
+    def stop(self) -> None:
+        """Nothing runs by itself here: the stepping thread's end is the tracking's."""
+
     def frame(self) -> None:
         t0 = time.perf_counter()
         frame = self.camera.grab()

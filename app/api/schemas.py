@@ -189,10 +189,14 @@ class MeOut(Out):
 
 # ---------------------------------------------------------------------------------- mode
 class AlarmOut(Out):
+    """One kind of alarm, coalesced: raised ``count`` times since ``first_time`` while unacknowledged."""
+
     name: str
     priority: Literal["high", "medium"]
     time: str  # ISO, the latest occurrence
-    reason: str
+    first_time: str  # ISO
+    count: int
+    reason: str  # the latest occurrence's
     acknowledged: bool
 
 
@@ -203,7 +207,9 @@ class ModeOut(Out):
     since: str  # ISO
     reason: str
     allowed: list[str]  # the targets a request would reach now
-    alarms: list[AlarmOut]  # unacknowledged
+    held: bool  # motion held inside the mode (calibrating while tracking is stale): it goes on by itself
+    hold_reason: str | None
+    alarms: list[AlarmOut]  # unacknowledged, latest last
     handles_engaged: bool
 
 
@@ -255,6 +261,17 @@ class FailureOut(Out):
     reason: str
 
 
+class PoseAgeBudgetOut(Out):
+    """How old a tracked pose may be: ``(1 + missed_frames) · frame period + latency + tick``."""
+
+    frame_period_ms: float
+    missed_frames: int
+    latency_ms: float  # measured capture → supervisor, 95th percentile with a margin
+    tick_period_ms: float
+    limit_ms: float
+    capped: bool  # the sum exceeded the safety cap
+
+
 class TrackingOut(Out):
     """The camera tracking's health over its last ~10 s (only ``frames`` before the first one)."""
 
@@ -266,6 +283,8 @@ class TrackingOut(Out):
     invalid: int | None = None
     last_failure: FailureOut | None = None
     max_pose_age_ms: float | None = None
+    pose_age_budget: PoseAgeBudgetOut | None = None  # None until a second of frames measured the latency
+    clock: Literal["real", "stepped"] | None = None
 
 
 class ToolOut(Out):

@@ -185,6 +185,7 @@ class Supervisor:
         self._tracking_ok: bool | None = None  # the tracking edge last reported (None: none yet)
         self._frames_since_stale = 0  # valid poses observed since tracking went stale
         self._held = False  # motion held inside the mode (a rule's ``hold``); a new mode starts released
+        self._hold_reason: str | None = None
         self._last_risk: str | None = None
         self._version = 0  # bumped by every change a guard depends on other than measurements
         self._listeners: list[Callable[[Change], None]] = []
@@ -358,6 +359,7 @@ class Supervisor:
             "reason": self._reason,
             "allowed": self.allowed(),
             "held": self._held,
+            "hold_reason": self._hold_reason,
             "alarms": [a.__dict__.copy() for a in self.alarms if not a.acknowledged],
         }
 
@@ -457,7 +459,7 @@ class Supervisor:
         if changed:
             self._mode, self._since, self._reason = after, now, why
         if changed or held != self._held:
-            self._held = held
+            self._held, self._hold_reason = held, (why if held else None)
             self._version += 1
             change = Change(before, after, held, event, why, now)
             for listener in self._listeners:

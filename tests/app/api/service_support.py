@@ -1,9 +1,12 @@
 """Helpers of the in-process API tests: a running service on the simulator, a token per role.
 
-A service is ``create_app(Settings(data_dir=tmp, sim=True, viewer_port=0))`` run by a ``TestClient``
-context (the lifespan: database, runtime, tracking process, tick thread; ~3 s to the first tracked
-frame). Every HTTP response is checked for 5xx by :class:`NoServerErrorClient`: the service must
-answer bad input with a 4xx, never an internal error.
+A service is ``create_app(Settings(data_dir=tmp, sim=True, viewer_port=0, clock="stepped"))`` run
+by a ``TestClient`` context (the lifespan: database, runtime, the stepping thread). On stepped time
+the simulator's robot, camera, tracking and supervisor advance together in fixed ticks, so a
+busy machine slows the simulation down instead of making the tracked pose stale: these tests
+check logic, never real-time margins (the benchmarks do), and :func:`wait_for` counts the
+service's own seconds. Every HTTP response is checked for 5xx by :class:`NoServerErrorClient`:
+the service must answer bad input with a 4xx, never an internal error.
 """
 
 from __future__ import annotations
@@ -71,6 +74,10 @@ class Service:
     def mode(self) -> str:
         return self.get("/mode").json()["mode"]
 
+    def wait_for(self, predicate: Callable[[], object], *, timeout_s: float = 5.0, what: str = "condition"):
+        """:func:`wait_for` on the service's own clock."""
+        return wait_for(predicate, timeout_s=timeout_s, what=what, clock=self.app.state.runtime.clock)
+
     def to_standby(self) -> None:
         """Bring the robot back to a clean ``standby`` (no fault, handles released, alarms acknowledged)."""
         m = self.mode()
@@ -114,8 +121,12 @@ def label_of(role: str) -> str:
     return f"test-{role}"
 
 
+STEPPED_SPEEDUP = 4.0  # the robot's motion up to 4x real time, when the machine can
+
+
 @contextmanager
 def running_service(data_dir: Path, **settings) -> Iterator[Service]:
+    settings = {"clock": "stepped", "stepped_speedup": STEPPED_SPEEDUP} | settings
     s = Settings(data_dir=data_dir, sim=True, viewer_port=0, **settings)
     app = create_app(s)
     db = open_database(s.url)
@@ -123,18 +134,28 @@ def running_service(data_dir: Path, **settings) -> Iterator[Service]:
     db.close()
     with NoServerErrorClient(app, raise_server_exceptions=False) as client:
         svc = Service(app, client, s, tokens)
-        wait_for(lambda: svc.get("/tool").json()["tracking_fresh"], what="fresh tracking after start")
+        svc.wait_for(lambda: svc.get("/tool").json()["tracking_fresh"], what="fresh tracking after start")
         yield svc
 
 
-def wait_for(predicate: Callable[[], object], *, timeout_s: float = 5.0, what: str = "condition"):
-    """Poll ``predicate`` (every 20 ms) until it is truthy; fail after ``timeout_s``."""
-    deadline = time.monotonic() + timeout_s
+BACKSTOP_S = 120.0  # real seconds: a stepped clock that stops advancing must not hang the suite
+
+
+def wait_for(
+    predicate: Callable[[], object],
+    *,
+    timeout_s: float = 5.0,
+    what: str = "condition",
+    clock: Callable[[], float] = time.monotonic,
+):
+    """Poll ``predicate`` (every 20 ms) until it is truthy; fail after ``timeout_s`` of ``clock``
+    (a service's stepped clock: its own seconds) or :data:`BACKSTOP_S` real seconds."""
+    deadline, backstop = clock() + timeout_s, time.monotonic() + BACKSTOP_S
     while True:
         value = predicate()
         if value:
             return value
-        if time.monotonic() > deadline:
+        if clock() > deadline or time.monotonic() > backstop:
             pytest.fail(f"timed out after {timeout_s} s waiting for {what}")
         time.sleep(0.02)
 

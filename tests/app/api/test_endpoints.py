@@ -22,7 +22,7 @@ from app.supervisor.table import REQUESTS
 from calib_core.formats import default_robot, default_robot_description, mean_position_error_mm, parse_measurements
 from calib_core.simulate import SimulationConfig
 
-from .service_support import simulated_poses, wait_for
+from .service_support import simulated_poses
 
 pytestmark = pytest.mark.usefixtures("restore")
 
@@ -98,7 +98,7 @@ def _open(service, target: str) -> dict:
         m = service.get("/mode").json()
         return m if target in m["allowed"] else None
 
-    return wait_for(mode, what=f"{target} to be allowed")
+    return service.wait_for(mode, what=f"{target} to be allowed")
 
 
 def test_get_mode_has_mode_since_reason_allowed(service):
@@ -172,7 +172,7 @@ def test_takeover_and_release(service):
     assert body["mode"] == "tele_surgical" and body["handles_engaged"] is True
     assert body["reason"] == TABLE[Mode.STANDBY, Event.TAKEOVER].reason
     # The handles' heartbeat keeps it there (the tick loop beats every 20 ms).
-    wait_for(lambda: service.get("/tool").json()["tracking_fresh"], what="ticks")
+    service.wait_for(lambda: service.get("/tool").json()["tracking_fresh"], what="ticks")
     assert service.mode() == "tele_surgical"
 
     r = service.post("/mode/release", role="surgeon")
@@ -333,7 +333,7 @@ def _tool(service) -> np.ndarray:
 
 
 def _wait_nearest(service, name: str) -> dict:
-    return wait_for(
+    return service.wait_for(
         lambda: (t := service.get("/tool").json())["nearest_region"] == name and t, what=f"nearest region {name}"
     )
 

@@ -1,14 +1,16 @@
 """A whole guided calibration over REST on the simulator, then the modes of an operation.
 
-30 captures (each moves the simulated robot to the D-optimal next pose, ~3 s, grabs a rendered
-stereo pair, measures it with the real front end and stores it), solve, compare with the
+Captures (each moves the simulated robot to the D-optimal next pose, grabs a rendered stereo
+pair, measures it with the real front end and stores it), a tracking loss in the middle of one
+(the motion holds inside ``calibrating`` and goes on by itself), solve, compare with the
 simulator's truth, activate, standby → active, e-stop, reset, takeover, release; the audit chain
-verifies and holds those events in that order. ~2 minutes: marked ``slow``, part of the suite.
+verifies and holds those events in that order. On stepped time (``service_support``): tracking
+cannot go stale because the machine is busy, so there is no hold but the one the test makes.
 """
 
 from __future__ import annotations
 
-import time
+import threading
 
 import numpy as np
 import pytest
@@ -16,7 +18,8 @@ import pytest
 from calib_core.formats import default_robot
 from calib_core.simulate import SimulationConfig
 
-CAPTURES = 30
+CAPTURES = 12  # enough for a determined, converged solve near the truth (the benchmark runs 30)
+HELD_CAPTURE = 3  # the capture during which the camera goes dark for a moment
 TRUTH = SimulationConfig()
 ROBOT = default_robot()
 UNKNOWN = "00000000-0000-0000-0000-000000000000"
@@ -31,16 +34,31 @@ def _diagnose(svc) -> str:
     )
 
 
-MAX_HOLDS = 6  # of 30 captures: seen 0–2 on a quiet machine; CI machines are shared and noisier
-
-
-def _resume_calibrating(svc) -> None:
-    """Request calibrating again once tracking is fresh (allowed), as the technician would."""
-    deadline = time.monotonic() + 10
-    while "calibrating" not in svc.get("/mode").json()["allowed"] and time.monotonic() < deadline:
-        time.sleep(0.05)
-    r = svc.post("/mode", role="surgeon", json={"target": "calibrating"})
-    assert r.status_code == 200, r.text
+def _capture_with_a_tracking_loss(svc, sid: str) -> dict:
+    """A capture during which the camera delivers nothing for a while: the supervisor holds the
+    motion (the robot stands), the mode stays calibrating, and once frames come again (and stay
+    fresh for a few) the capture goes on and stores its pose."""
+    rt = svc.app.state.runtime
+    camera = rt.hardware.camera
+    answer: dict = {}
+    t = threading.Thread(target=lambda: answer.update(r=svc.post(f"/calibrations/{sid}/capture", role="technician")))
+    t.start()
+    svc.wait_for(lambda: svc.get("/robot").json()["moving"], what="the capture's motion")
+    camera.alive = False
+    try:
+        held = svc.wait_for(lambda: (m := svc.get("/mode").json())["held"] and m, what="the hold")
+        assert held["mode"] == "calibrating" and "stale" in held["hold_reason"], held
+        q_held, t_held = svc.get("/robot").json()["q_serial"], rt.clock()
+        svc.wait_for(lambda: rt.clock() > t_held + 0.5, what="half a second of the hold")
+        robot = svc.get("/robot").json()
+        assert robot["moving"] is False and robot["q_serial"] == q_held  # it stands while held
+    finally:
+        camera.alive = True
+    t.join(120)
+    r = answer["r"]
+    assert r.status_code == 201, f"{r.status_code} {r.text}; {_diagnose(svc)}"
+    assert svc.get("/mode").json()["held"] is False
+    return r.json()
 
 
 @pytest.mark.slow
@@ -66,26 +84,17 @@ def test_guided_calibration_and_operation(fresh_service, result_validator):
     assert r.status_code == 422 and "outside the limits" in r.json()["detail"] and "q_serial[0]" in r.json()["detail"]
     assert svc.get("/robot").json()["moving"] is False and svc.get("/robot").json()["q_serial"] == q0
 
-    # A tracking hiccup (no pose for 100 ms) makes the supervisor hold the robot in standby in
-    # the middle of a capture; the technician then resumes (requests calibrating again) and the
-    # capture is retried. That is the procedure working as designed; more than a few holds in 30
-    # captures would mean tracking is not keeping up, and fails the test.
-    holds = []
     for i in range(CAPTURES):
-        while True:
+        if i == HELD_CAPTURE:
+            pose = _capture_with_a_tracking_loss(svc, sid)
+        else:
             r = svc.post(f"/calibrations/{sid}/capture", role="technician")
-            if r.status_code == 409 and "standby" in r.json()["detail"] and len(holds) < MAX_HOLDS:
-                holds.append(f"capture {i}: {r.json()['detail']}; {_diagnose(svc)}")
-                _resume_calibrating(svc)
-                continue
-            break
-        assert r.status_code == 201, f"capture {i}: {r.status_code} {r.text}; {_diagnose(svc)}; holds: {holds}"
-        pose = r.json()
+            assert r.status_code == 201, f"capture {i}: {r.status_code} {r.text}; {_diagnose(svc)}"
+            pose = r.json()
         assert pose["index"] == i and pose["source"] == "capture"
         assert len(pose["points_camera"]) == len(ROBOT.pattern)
         for side in ("left", "right"):
             assert (svc.settings.data_dir / pose["images"][side]).is_file()
-    print(f"\n{CAPTURES} captures, {len(holds)} holds on stale tracking" + "".join(f"\n  {h}" for h in holds))
     assert svc.get(f"/calibrations/{sid}").json()["pose_count"] == CAPTURES
 
     r = svc.post(f"/calibrations/{sid}/solve", role="technician")
@@ -133,9 +142,10 @@ def test_guided_calibration_and_operation(fresh_service, result_validator):
     for ev, a, b, role in expected:
         want = (ev, a, b, svc.actor(role))
         assert any(x == want for x in it), f"{want} missing (in order) from the audit: {accepted}"
-    # No mode change happened that the steps did not ask for, except the holds seen above: each
-    # is a stale-tracking drop to standby followed by the technician's resume, during the captures.
+    # No mode change happened that the steps did not ask for: the tracking loss held the motion
+    # inside calibrating (one stale and one fresh edge there) and the one press of calibrating did.
     changes = [(e["event"], e["from"], e["to"]) for e in audit["entries"] if e["from"] != e["to"]]
-    hold = [("tracking_stale", "calibrating", "standby"), ("request_calibrating", "standby", "calibrating")]
     wanted = [(ev, a, b) for ev, a, b, _ in expected if a != b]
-    assert changes == wanted[:1] + hold * len(holds) + wanted[1:], (changes, holds)
+    assert changes == wanted, changes
+    in_calibrating = [(e["event"], e["accepted"]) for e in audit["entries"] if e["from"] == e["to"] == "calibrating"]
+    assert in_calibrating.count(("tracking_stale", True)) == 1 and in_calibrating.count(("tracking_fresh", True)) == 1
