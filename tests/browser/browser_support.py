@@ -4,7 +4,8 @@
   (``HYBRIDCAL_REQUIRE_BROWSER=1``, set by ``.ci/run``) or skips the browser tests.
 - ``launch(playwright)``: chromium headless with SwiftShader WebGL (the flags the issue requires).
 - ``LiveService``: one ``hybridcal serve --sim`` process with a token for every role.
-- ``shot(page_or_locator, name)``: a screenshot into ``build/test-artifacts/browser/``.
+- ``shot(page_or_locator, name)``: a screenshot into ``build/test-artifacts/browser/``
+  (``screenshot_page``: a full page of the dashboard with its scroller unrolled).
 - ``canvas_stats(png)``, ``hide_overlays(page)``: whether a canvas shows a drawn scene.
 """
 
@@ -230,15 +231,44 @@ def shot(target, name: str, *, full_page: bool = True) -> bytes:
     page = getattr(target, "page", target)  # a Locator knows its page; a Page is its own
     path = artifact_path(page, name)
     if target is page:
-        return page.screenshot(path=path, full_page=full_page)
+        return screenshot_page(page, path, full_page=full_page)
     return target.screenshot(path=path)
 
 
+#: The dashboard scrolls inside ``<main>``, below the banner (frontend/app.css), and Playwright's
+#: full-page screenshot sees only the document's scroll: this style unrolls ``<main>`` into the
+#: document for the screenshot (removed afterwards).
+UNROLL_MAIN_CSS = (
+    "html, body { height: auto !important; overflow: visible !important; } main { overflow: visible !important; }"
+)
+
+#: Where ``<main>`` is scrolled to, if it is the dashboard's scroller and its content overflows; else null.
+_MAIN_SCROLL = """() => {
+  const m = document.querySelector('body > main');
+  return m && document.querySelector('#top') && m.scrollHeight > m.clientHeight ? m.scrollTop : null;
+}"""
+
+
+def screenshot_page(page, path: Path, *, full_page: bool = True) -> bytes:
+    """``page.screenshot``; for a full page of the dashboard, with ``<main>`` unrolled (and scrolled
+    back where it was afterwards). Any other page (the viewer's) is taken as it is."""
+    scrolled = page.evaluate(_MAIN_SCROLL) if full_page else None
+    if scrolled is None:
+        return page.screenshot(path=path, full_page=full_page)
+    style = page.add_style_tag(content=UNROLL_MAIN_CSS)
+    try:
+        return page.screenshot(path=path, full_page=True)
+    finally:
+        style.evaluate("e => e.remove()")
+        page.evaluate("y => { document.querySelector('body > main').scrollTop = y; }", scrolled)
+
+
 def scroll_under_banner(page, selector: str) -> None:
-    """Scroll so that ``selector`` starts right under the page's sticky banner (for a viewport shot)."""
+    """Scroll the dashboard (its ``<main>``) so that ``selector`` starts right under the banner
+    (for a viewport shot)."""
     page.evaluate(
-        "s => window.scrollTo(0, document.querySelector(s).getBoundingClientRect().top + window.scrollY"
-        " - document.querySelector('#top').offsetHeight - 8)",
+        "s => { const m = document.querySelector('body > main');"
+        " m.scrollTop += document.querySelector(s).getBoundingClientRect().top - m.getBoundingClientRect().top - 8; }",
         selector,
     )
 

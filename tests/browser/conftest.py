@@ -36,6 +36,7 @@ from .browser_support import (
     launch,
     launch_failure,
     register_page,
+    screenshot_page,
     start_service,
     yield_cpu_to_the_robot,
 )
@@ -118,7 +119,7 @@ def _page_and_console(browser, request) -> Iterator[tuple]:
     finally:
         path = artifact_path(page)
         try:
-            page.screenshot(path=path, full_page=True)
+            screenshot_page(page, path)  # the full page
             saved = f"screenshot: {path}"
         except Exception as exc:  # a crashed or closed page: report it, keep the test's own outcome
             saved = f"no screenshot ({type(exc).__name__}: {exc})"
