@@ -14,17 +14,62 @@ const LIVE_TIMEOUT_MS = 1500; // tool events come at 10 Hz: after this long with
 export function showMode(m) {
   S.mode = m;
   renderBanner();
-  const alarms = m.alarms || [];
-  $("#alarms").classList.toggle("hidden", alarms.length === 0);
-  $("#alarm-list").replaceChildren(
-    ...alarms.map((a) => {
-      const li = document.createElement("li");
-      li.className = a.priority;
-      li.textContent = `${a.priority.toUpperCase()} · ${new Date(a.time).toLocaleTimeString()} · ${a.name}: ${a.reason}`;
-      return li;
-    }),
-  );
+  renderAlarms(m.alarms || []);
   updateControls();
+}
+
+// The unacknowledged alarms, one line each. The service coalesces repeats of a kind into one
+// alarm (count, first_time; reason and time are the latest); a service that does not sends each
+// repeat as an alarm of its own, without count and first_time (read as 1 and time). High before
+// medium, the latest first; the list scrolls within its few lines' height (app.css), so the
+// banner keeps its size however many there are. showMode runs on every mode change and GET /mode:
+// lines are reused and written only where what they show changed.
+const PRIORITY_ORDER = { high: 0, medium: 1 };
+const ALARM_LINES_SHOWN = 3; // the list's max-height in app.css; the rest scroll
+
+function alarmView(a) {
+  const count = a.count ?? 1;
+  const last = new Date(a.time);
+  const first = new Date(a.first_time ?? a.time);
+  const clock = (d) => d.toLocaleTimeString();
+  return {
+    priority: a.priority,
+    last: last.getTime(),
+    parts: [
+      a.priority.toUpperCase(),
+      ` · ${a.name}`,
+      count > 1 ? ` ×${count}` : "",
+      `: ${a.reason}`,
+      count > 1 && first.getTime() !== last.getTime()
+        ? ` · first ${clock(first)} · last ${clock(last)}`
+        : ` · ${clock(last)}`,
+    ],
+  };
+}
+
+const ALARM_PARTS = ["priority", "name", "count", "reason", "when"]; // one span each, in this order
+
+function renderAlarms(alarms) {
+  const views = alarms.filter((a) => !a.acknowledged).map(alarmView)
+    .sort((x, y) => (PRIORITY_ORDER[x.priority] ?? 9) - (PRIORITY_ORDER[y.priority] ?? 9) || y.last - x.last);
+  $("#alarms").classList.toggle("hidden", views.length === 0);
+  const more = views.length - ALARM_LINES_SHOWN;
+  setText($("#alarm-more"), more > 0 ? `${views.length} alarms · scroll for ${more} more` : "");
+  setClass($("#alarm-more"), more > 0 ? "" : "hidden");
+  const list = $("#alarm-list");
+  while (list.children.length > views.length) list.lastElementChild.remove();
+  views.forEach((v, i) => {
+    let li = list.children[i];
+    if (!li) {
+      li = document.createElement("li");
+      for (const part of ALARM_PARTS) li.appendChild(document.createElement("span")).className = part;
+      list.appendChild(li);
+    }
+    setClass(li, v.priority);
+    v.parts.forEach((text, k) => setText(li.children[k], text));
+    const full = v.parts.join("");
+    if (li.title !== full) li.title = full; // the whole line, when it is cut to the list's width
+  });
 }
 
 function renderBanner() {

@@ -25,7 +25,7 @@ export function updateControls() {
     $("#release").disabled = !handles;
   }
   if (may("reset")) $("#reset").disabled = m !== "fault";
-  if (may("acknowledge")) $("#ack").disabled = !(S.mode && S.mode.alarms.length);
+  if (may("acknowledge")) $("#ack").disabled = !(S.mode && (S.mode.alarms || []).some((a) => !a.acknowledged));
   $("#estop").disabled = !S.me;
   const cal = may("calibrate");
   const hasSession = !!S.session;
