@@ -12,6 +12,13 @@ export function setText(el, text) {
 export function setClass(el, cls) {
   if (el.className !== cls) el.className = cls;
 }
+// innerHTML, written only when the markup differs from what setHTML last wrote into el.
+const lastHTML = new WeakMap();
+export function setHTML(el, html) {
+  if (lastHTML.get(el) === html) return;
+  lastHTML.set(el, html);
+  el.innerHTML = html;
+}
 
 export function notify(message, kind = "error") {
   const n = $("#notice");

@@ -1,16 +1,18 @@
 // Registration inspection: residual statistics of the used poses, the predicted tool-tip error
 // (refreshed every 2 s while its tab shows), and the pose selection the 3D scene shows.
 import { api } from "./api.js";
-import { $, $$, fmtMm, guarded, notify } from "./dom.js";
+import { $, $$, fmtMm, guarded, notify, setHTML, setText } from "./dom.js";
 import { S } from "./state.js";
 
+// Rendered on every 2 s poll: each table is written only when its markup changes (rows replaced
+// under the pointer every 2 s would also swallow clicks on a slow machine).
 export function renderInspection() {
   const insp = S.inspection;
-  $("#inspect-source").textContent = insp && insp.source
-    ? `Corner residuals against ${insp.source}.` : "No poses in this session.";
+  setText($("#inspect-source"), insp && insp.source
+    ? `Corner residuals against ${insp.source}.` : "No poses in this session.");
   const kv = (rows) => rows.map(([k, v]) => `<tr><td>${k}</td><td>${v}</td></tr>`).join("");
   const st = insp && insp.statistics;
-  $("#inspect-stats tbody").innerHTML = st
+  setHTML($("#inspect-stats tbody"), st
     ? kv([
       ["poses used / corners", `${st.poses} / ${st.corners}`],
       ["corner residual RMS", `${fmtMm(st.rms_mm)} mm`],
@@ -18,31 +20,23 @@ export function renderInspection() {
       ["largest", `${fmtMm(st.max_mm)} mm`],
       ["worst pose", `#${st.worst_pose}`],
     ])
-    : kv([["statistics", "—"]]);
+    : kv([["statistics", "—"]]));
   const tip = insp && insp.tool_tip;
-  $("#tool-error tbody").innerHTML = tip
+  setHTML($("#tool-error tbody"), tip
     ? kv([
       ["one sigma x, y, z", `${tip.sigma_mm.map((v) => v.toFixed(3)).join(", ")} mm`],
       ["RMS", `${tip.rms_mm.toFixed(3)} mm`],
       ["95 % bound", `${tip.bound95_mm.toFixed(3)} mm`],
       ["from", `result ${tip.result_id}, at the current joints`],
     ])
-    : kv([["tool tip", "solve the session to predict it"]]);
-  const tbody = $("#inspect-poses tbody");
+    : kv([["tool tip", "solve the session to predict it"]]));
   const worst = st ? st.worst_pose : null;
-  tbody.replaceChildren(
-    ...((insp && insp.poses) || []).map((p) => {
-      const tr = document.createElement("tr");
-      tr.dataset.index = p.index;
-      tr.classList.toggle("excluded", p.excluded);
-      tr.classList.toggle("worst", p.index === worst);
-      tr.classList.toggle("selected", p.index === S.selectedPose);
-      tr.innerHTML = `<td>${p.index}${p.excluded ? " (excluded)" : ""}</td><td class="rms">${fmtMm(p.rms_mm)}</td><td>${fmtMm(p.max_mm)}</td>
-        <td>${p.index === S.selectedPose ? "shown in 3D" : ""}</td>`;
-      tr.onclick = () => selectPose(p.index);
-      return tr;
-    }),
-  );
+  setHTML($("#inspect-poses tbody"), ((insp && insp.poses) || []).map((p) => {
+    const cls = [p.excluded && "excluded", p.index === worst && "worst", p.index === S.selectedPose && "selected"];
+    return `<tr data-index="${p.index}" class="${cls.filter(Boolean).join(" ")}">` +
+      `<td>${p.index}${p.excluded ? " (excluded)" : ""}</td><td class="rms">${fmtMm(p.rms_mm)}</td><td>${fmtMm(p.max_mm)}</td>
+        <td>${p.index === S.selectedPose ? "shown in 3D" : ""}</td></tr>`;
+  }).join(""));
 }
 
 export async function selectPose(index) {
@@ -77,5 +71,9 @@ async function refreshToolError() {
 }
 
 export function wireInspection() {
+  $("#inspect-poses tbody").onclick = (e) => {
+    const tr = e.target.closest("tr[data-index]");
+    if (tr) selectPose(Number(tr.dataset.index));
+  };
   setInterval(refreshToolError, 2000);
 }
