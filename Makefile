@@ -46,8 +46,9 @@ $(CHROMIUM):
 	  || { $$apt update -q >/dev/null && $$apt install -y -q chromium >/dev/null; } \
 	  || skip "apt-get install -y chromium failed (see the output above)"
 
+# Both cores: pytest-xdist, a module's tests (and all browser tests) on one process (tests/conftest.py).
 test: $(STAMP) $(BROWSER)
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n 2 --dist loadgroup
 
 # Property tests with new random examples (the suite itself draws the same ones on every run).
 explore: $(STAMP)

@@ -22,6 +22,18 @@ settings.register_profile("explore", print_blob=True)
 settings.load_profile(os.environ.get("HYBRIDCAL_HYPOTHESIS_PROFILE", "ci"))
 
 
+@pytest.hookimpl(tryfirst=True)  # before pytest-xdist reads the groups
+def pytest_collection_modifyitems(config, items):
+    """``make test`` runs the suite on two processes (pytest-xdist, ``--dist loadgroup``): the
+    tests of a module stay on one (they share its module-scoped service or scenario), and the
+    browser tests all on one (one chromium, one server)."""
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            module = item.nodeid.split("::")[0]
+            group = "browser" if module.startswith("tests/e2e/browser/") else module
+            item.add_marker(pytest.mark.xdist_group(group))
+
+
 @pytest.fixture(scope="session")
 def robot():
     """The shipped SCORBOT-ER 4u + triglide (parsed)."""

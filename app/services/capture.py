@@ -122,7 +122,14 @@ class CaptureService:
                     lambda: robot.command(q, qp), mode=Mode.CALIBRATING, since=entered
                 ):
                     if held_s > 0:
-                        self.hub.publish("capture", session=session_id, state="moving", resumed=True)
+                        self.hub.publish(
+                            "capture",
+                            session=session_id,
+                            state="moving",
+                            q_serial=q.tolist(),
+                            q_parallel=qp.tolist(),
+                            resumed=True,
+                        )
                     commanded = True
                 if moving_s > MOVE_TIMEOUT_S:
                     robot.stop()

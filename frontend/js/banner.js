@@ -78,7 +78,8 @@ function renderBanner() {
   const stale = S.me && Date.now() - S.lastEvent > LIVE_TIMEOUT_MS;
   setClass($("#banner"), stale ? "stale" : m.mode);
   setText($("#mode"), (stale ? "? " : "") + (MODE_LABEL[m.mode] || m.mode));
-  setText($("#why"), stale ? `NO LIVE DATA — last known mode ${m.mode}: ${m.reason}` : m.reason);
+  const why = m.held ? `HOLDING — ${m.hold_reason || m.reason}` : m.reason;
+  setText($("#why"), stale ? `NO LIVE DATA — last known mode ${m.mode}: ${m.reason}` : why);
   const since = new Date(m.since);
   const secs = Math.max(0, Math.round((Date.now() - since.getTime()) / 1000));
   const ago = secs < 120 ? `${secs} s` : secs < 7200 ? `${Math.floor(secs / 60)} min` : `${Math.floor(secs / 3600)} h`;

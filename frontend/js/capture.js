@@ -92,9 +92,10 @@ function renderCaptureProgress() {
 export function showCaptureState(ev) {
   const st = $("#capture-state");
   if (ev.state === "moving") {
-    st.textContent = "moving to the suggested pose…";
+    st.textContent = ev.resumed ? "tracking is fresh again: moving on to the pose…" : "moving to the suggested pose…";
     $("#next-pose").textContent = poseText(ev.q_serial, ev.q_parallel);
-  } else if (ev.state === "measuring") st.textContent = "measuring the stereo pair…";
+  } else if (ev.state === "held") st.textContent = `held: ${ev.reason} (the capture goes on by itself)`;
+  else if (ev.state === "measuring") st.textContent = "measuring the stereo pair…";
   else if (ev.state === "stored") st.textContent = `pose ${ev.index} stored`;
 }
 

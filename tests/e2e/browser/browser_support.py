@@ -76,47 +76,7 @@ def chromium_problem() -> str | None:
 
 def launch(playwright):
     """Chromium headless (new mode) with software WebGL; raises Playwright's error if it cannot start."""
-    browser = playwright.chromium.launch(executable_path=chromium_path(), headless=True, args=CHROMIUM_ARGS)
-    yield_cpu_to_the_robot()
-    return browser
-
-
-#: The process names (``/proc/PID/comm``) of chromium's browser, zygote, GPU and renderer processes.
-CHROMIUM_PROCESS_NAMES = frozenset({"chromium", "chrome", "chrome_crashpad"})
-#: The nice value the browser's threads get (the lowest priority).
-BROWSER_NICE = 19
-
-
-def yield_cpu_to_the_robot() -> int:
-    """Give every thread of every chromium process the lowest CPU priority; returns how many.
-
-    In the operating room the browser runs on a workstation of its own; here it shares two cores
-    with the simulated robot, its 30 Hz tracking process and the supervisor's 100 ms stale-pose
-    watchdog. Chromium raises its GPU process's threads to nice −8 (display priority), and
-    SwiftShader does the GPU's work on the CPU: left so, the browser starves the tracking and the
-    supervisor (rightly) holds the robot. Lowering the browser's priority stands in for the separate
-    machine; nothing of the service is changed. Nice values are per thread on Linux, so every task
-    of every process is set; the page fixture calls this again for the renderers of new pages.
-    """
-    changed = 0
-    for pid in filter(str.isdigit, os.listdir("/proc")):
-        try:
-            with open(f"/proc/{pid}/comm") as f:
-                comm = f.read().strip()
-            # Debian's /usr/bin/chromium is a shell script: the processes are /usr/lib/chromium/chromium.
-            if comm not in CHROMIUM_PROCESS_NAMES:
-                continue
-            for tid in os.listdir(f"/proc/{pid}/task"):
-                os.setpriority(os.PRIO_PROCESS, int(tid), BROWSER_NICE)
-                changed += 1
-            # With the kernel's autogroups (sched_autogroup_enabled, Debian's default) the CPU is
-            # shared between sessions first and by nice only within one: the browser's session
-            # needs the lower priority too, or it still takes its session's share from the robot.
-            with open(f"/proc/{pid}/autogroup", "w") as f:
-                f.write(str(BROWSER_NICE))
-        except (OSError, PermissionError):  # gone meanwhile, not ours, or no autogroups
-            continue
-    return changed
+    return playwright.chromium.launch(executable_path=chromium_path(), headless=True, args=CHROMIUM_ARGS)
 
 
 def launch_failure(exc: Exception) -> str:
@@ -173,19 +133,17 @@ def start_service(data_dir: Path, log: Path) -> LiveService:
 
 
 def wait_tracking_settled(svc: LiveService, *, timeout: float = 60.0) -> dict:
-    """Until the camera tracking has run steadily for a few seconds (as the robot's start-up is
-    over before a technician starts a procedure): in its first seconds the worker and the service
-    warm up, frames come irregularly and the supervisor's stale-pose watchdog holds the robot."""
+    """Until the tracking's pose-age budget is measured (its first second of frames) and the
+    pose is fresh: the robot's start-up is over before a technician starts a procedure."""
     deadline = time.monotonic() + timeout
     with svc.api("observer") as api:
         while True:
             t = api.get("/tracking").json()
-            steady = t.get("frames", 0) >= 150 and t["capture_interval_ms"]["max"] < 0.7 * t["max_pose_age_ms"]
-            if steady:
+            if t.get("pose_age_budget") is not None and api.get("/tool").json()["tracking_fresh"]:
                 return t
             if time.monotonic() > deadline:
                 raise RuntimeError(f"tracking did not settle within {timeout:.0f} s: {t}")
-            time.sleep(0.5)
+            time.sleep(0.25)
 
 
 def wait_http(url: str, *, timeout: float, what: str) -> None:

@@ -38,7 +38,6 @@ from .browser_support import (
     register_page,
     screenshot_page,
     start_service,
-    yield_cpu_to_the_robot,
 )
 
 _HERE = Path(__file__).parent
@@ -109,7 +108,6 @@ def _page_and_console(browser, request) -> Iterator[tuple]:
     context = browser.new_context(viewport=VIEWPORT)
     context.set_default_timeout(PAGE_TIMEOUT_MS)
     page = context.new_page()
-    yield_cpu_to_the_robot()  # the new page's renderer
     register_page(page, request.node.name)
     errors: list[str] = []
     page.on("console", lambda msg: errors.append(f"console.error: {msg.text}") if msg.type == "error" else None)

@@ -20,7 +20,6 @@ from calib_core.simulate import SimulationConfig
 from .browser_support import scroll_under_banner, shot
 
 CAPTURES = 10  # enough for a determined, converged solve; each capture is ~3 s of simulated motion
-MAX_HOLDS = 4  # stale-tracking holds tolerated (as in tests/app/api/test_guided.py)
 TRUTH = SimulationConfig()
 
 
@@ -51,36 +50,25 @@ def _diagnose(live_service) -> str:
     )
 
 
-def _capture_all(page, expect, live_service) -> list[str]:
-    """Enter calibrating and capture to the target; a stale-tracking hold (the supervisor drops to
-    standby) is resumed as a technician would, up to ``MAX_HOLDS`` times. Returns the holds' reasons."""
-    from playwright.sync_api import TimeoutError as PlaywrightTimeout
-
-    holds: list[str] = []
-    calibrating = page.locator(".mode-req[data-target='calibrating']")
-    while True:
-        if page.locator("#banner").get_attribute("class") != "calibrating":
-            expect(calibrating).to_be_enabled(timeout=20_000)  # allowed again once tracking is fresh
-            calibrating.click()
-        try:
-            page.locator("#capture-all").click(timeout=5_000)
-        except PlaywrightTimeout:  # the mode dropped between the two clicks
-            holds.append(f"before the start: {page.locator('#why').text_content()}")
-        else:
-            page.wait_for_function(
-                """n => document.querySelector('#capture-count').textContent.startsWith(n + ' of')
-                       || document.querySelector('#banner').className !== 'calibrating'""",
-                arg=CAPTURES,
-                polling=250,  # not Playwright's default 'raf': that makes the page draw 60 frames a second
-                timeout=CAPTURES * 20_000,
-            )
-            if page.locator("#capture-count").text_content().startswith(f"{CAPTURES} of"):
-                return holds
-            holds.append(page.locator("#why").text_content())
-        assert len(holds) <= MAX_HOLDS, f"{holds}; {_diagnose(live_service)}"
-        # The capture in flight is refused (the robot holds); the run stops. Then resume, as the
-        # technician would: a human decision, the page does not resume on its own.
-        expect(page.locator("#capture-stop")).to_be_disabled(timeout=30_000)
+def _capture_all(page, expect, live_service) -> None:
+    """One press of Calibrating, then Capture all to the target. A late tracked pose holds the
+    motion inside calibrating and the capture goes on by itself: the run needs no second press,
+    whatever the machine's load (the browser here runs at normal priority, beside the robot)."""
+    page.locator(".mode-req[data-target='calibrating']").click()
+    expect(page.locator("#banner")).to_have_class("calibrating")
+    page.locator("#capture-all").click()
+    page.wait_for_function(
+        """n => document.querySelector('#capture-count').textContent.startsWith(n + ' of')
+               || document.querySelector('#banner').className !== 'calibrating'""",
+        arg=CAPTURES,
+        polling=250,  # not Playwright's default 'raf': that makes the page draw 60 frames a second
+        timeout=CAPTURES * 30_000,
+    )
+    assert page.locator("#capture-count").text_content().startswith(f"{CAPTURES} of"), _diagnose(live_service)
+    with live_service.api("observer") as api:
+        entries = api.get("/audit", params={"limit": 1000}).json()["entries"]
+    changes = [(e["event"], e["from"], e["to"]) for e in entries if e["from"] != e["to"]]
+    assert changes == [("request_calibrating", "standby", "calibrating")], f"{changes}; {_diagnose(live_service)}"
 
 
 def _real_errors(errors: list[str]) -> list[str]:
