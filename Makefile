@@ -47,8 +47,10 @@ $(CHROMIUM):
 	  || skip "apt-get install -y chromium failed (see the output above)"
 
 # Both cores: pytest-xdist, a module's tests (and all browser tests) on one process (tests/conftest.py).
+# One BLAS thread per process: two workers and the services they start share two cores, and
+# OpenBLAS's spinning threads made a numpy-heavy test 4x slower.
 test: $(STAMP) $(BROWSER)
-	$(BIN)/python -m pytest -n 2 --dist loadgroup
+	OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(BIN)/python -m pytest -n 2 --dist loadgroup
 
 # Property tests with new random examples (the suite itself draws the same ones on every run).
 explore: $(STAMP)

@@ -54,6 +54,8 @@ def _capture_all(page, expect, live_service) -> None:
     """One press of Calibrating, then Capture all to the target. A late tracked pose holds the
     motion inside calibrating and the capture goes on by itself: the run needs no second press,
     whatever the machine's load (the browser here runs at normal priority, beside the robot)."""
+    with live_service.api("observer") as api:
+        before = api.get("/audit", params={"limit": 1}).json()["total"]  # the package's service: earlier tests' entries
     page.locator(".mode-req[data-target='calibrating']").click()
     expect(page.locator("#banner")).to_have_class("calibrating")
     page.locator("#capture-all").click()
@@ -66,7 +68,7 @@ def _capture_all(page, expect, live_service) -> None:
     )
     assert page.locator("#capture-count").text_content().startswith(f"{CAPTURES} of"), _diagnose(live_service)
     with live_service.api("observer") as api:
-        entries = api.get("/audit", params={"limit": 1000}).json()["entries"]
+        entries = api.get("/audit", params={"offset": before, "limit": 1000}).json()["entries"]
     changes = [(e["event"], e["from"], e["to"]) for e in entries if e["from"] != e["to"]]
     assert changes == [("request_calibrating", "standby", "calibrating")], f"{changes}; {_diagnose(live_service)}"
 
