@@ -5,12 +5,13 @@ Run by hand: ``python benchmarks/bench_dashboard.py [--captures 30] [--presses 2
 results in ``benchmarks/results/dashboard.md`` and ``.json`` (``--quick``: 10 captures and 5 presses,
 a smoke check, written to a new temporary folder unless ``--out`` is given). The real
 ``hybridcal serve --sim`` and Debian's Chromium (headless, SwiftShader) through Playwright, on the
-same machine; the browser at the lowest CPU priority, as in the browser tests (it stands for the
-separate workstation).
+same machine, the browser at normal priority (as a newcomer runs it: nothing reniced).
 
 1. *Procedure*: sign in → new session → calibrating → capture all (N poses) → solve → activate,
-   through the page's buttons only; the wall time of each stage and the stale-tracking holds
-   resumed on the way. The issue's bar: a whole calibration in under two minutes.
+   through the page's buttons only; the wall time of each stage, the presses of Calibrating it
+   took (a stale tracked pose holds the motion inside calibrating and the capture goes on by
+   itself: one press), and the holds on the way (from the audit). The issue's bar: one press and
+   a whole calibration in under two minutes.
 2. *E-stop → banner*: the time from the button's click (in the page) until the banner shows
    ``fault``; and from another tool's ``POST /mode/estop`` until the banner shows it (the event
    stream's path: supervisor → audit → WebSocket → page). Medians and 95th percentiles.
@@ -28,9 +29,9 @@ import common  # benchmarks/common.py (run as a script: its folder is on sys.pat
 
 sys.path[:0] = [str(common.ROOT), str(common.ROOT / "tests" / "e2e" / "process")]
 
-from tests.browser.browser_support import VIEWPORT, launch, start_service, yield_cpu_to_the_robot  # noqa: E402
+from tests.e2e.browser.browser_support import VIEWPORT, launch, start_service  # noqa: E402
 
-MAX_HOLDS = 10
+MAX_PRESSES = 10
 QUICK = {"captures": 10, "presses": 5}  # 10 captures: what the browser tests solve (a determined, converged solve)
 
 CLICK_TO_BANNER = """async () => {
@@ -75,11 +76,16 @@ def procedure(page, svc, captures: int) -> dict:
     page.click("#new-session")
     page.wait_for_selector("#session-info:has-text('0 poses')")
     page.fill("#target", str(captures))
-    holds = 0
+    with svc.api("observer") as api:
+        audit_from = api.get("/audit", params={"limit": 1}).json()["total"]
+    presses = 0
     while True:
         if page.locator("#banner").get_attribute("class") != "calibrating":
+            if presses >= MAX_PRESSES:
+                raise RuntimeError(f"{presses} presses of Calibrating: the procedure keeps dropping out of it")
             page.locator(".mode-req[data-target='calibrating']").click(timeout=30_000)
             page.wait_for_selector("#banner.calibrating")
+            presses += 1
         page.locator("#capture-all").click(timeout=10_000)
         page.wait_for_function(
             """n => document.querySelector('#capture-count').textContent.startsWith(n + ' of')
@@ -90,10 +96,10 @@ def procedure(page, svc, captures: int) -> dict:
         )
         if page.locator("#capture-count").text_content().startswith(f"{captures} of"):
             break
-        holds += 1
-        if holds > MAX_HOLDS:
-            raise RuntimeError(f"{holds} stale-tracking holds: the machine is too busy to measure the procedure")
         page.wait_for_selector("#capture-stop:disabled", timeout=30_000)
+    with svc.api("observer") as api:
+        entries = api.get("/audit", params={"offset": audit_from, "limit": 1000}).json()["entries"]
+    holds = sum(e["event"] == "tracking_stale" and e["from"] == e["to"] == "calibrating" for e in entries)
     stage(f"capture {captures} poses")
     page.click("#solve")
     page.wait_for_selector("#param-table td.sigma", timeout=60_000)
@@ -102,7 +108,7 @@ def procedure(page, svc, captures: int) -> dict:
     page.click("#activate")
     page.wait_for_selector("#in-force:has-text('In force: result')")
     stage("activate")
-    return {"stages_s": stages, "total_s": sum(stages.values()), "holds": holds}
+    return {"stages_s": stages, "total_s": sum(stages.values()), "presses": presses, "holds": holds}
 
 
 def estop_latency(page, svc, presses: int) -> dict:
@@ -152,14 +158,15 @@ def render_markdown(res: dict, *, captures: int, presses: int, generated: str) -
         "",
         f"- Machine: nproc = {m['nproc']} ({m['processor']}, {m['platform']}), shared; CPython {m['python']}.",
         f"- Code: commit {src['git_commit']}, frontend/ modified: {src['frontend_modified']}.",
-        "- The real service (`--sim`) and Debian's Chromium headless (SwiftShader) on the same 2 cores;"
-        " the browser at the lowest CPU priority (as in the browser tests).",
+        "- The real service (`--sim`, real time: the tracking process at 30 Hz) and Debian's Chromium"
+        " headless (SwiftShader) on the same 2 cores, the browser at normal priority.",
         "",
-        f"## 1. Procedure ({captures} captures), target: under 2 minutes",
+        f"## 1. Procedure ({captures} captures), targets: one press of Calibrating, under 2 minutes",
         "",
         common.md_table(["stage", "seconds"], stages),
         "",
-        f"Stale-tracking holds resumed on the way: {proc['holds']}.",
+        f"Presses of Calibrating: **{proc.get('presses', '–')}** ({common.verdict(proc.get('presses') == 1)}). "
+        f"Stale-tracking holds inside calibrating (the capture went on by itself): {proc['holds']}.",
         "",
         "## 2. E-stop on the banner",
         "",
@@ -186,7 +193,6 @@ def main() -> None:
             with sync_playwright() as p:
                 browser = launch(p)
                 page = browser.new_page(viewport=VIEWPORT)
-                yield_cpu_to_the_robot()
                 proc = procedure(page, svc, captures)
                 lat = estop_latency(page, svc, presses)
                 browser.close()
