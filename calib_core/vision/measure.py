@@ -20,7 +20,7 @@ from ..se3 import Array
 from .camera import StereoCamera
 from .detect import BoardDetection, check_board, detect_board
 from .pose import pose_from_points, refine_pose_reprojection
-from .triangulate import sampson_distance, triangulate
+from .triangulate import sampson_distance, triangulate_ideal
 
 MAX_EPIPOLAR_PX = 2.0  # median Sampson distance above which left and right do not show the same corners
 MAX_REPROJECTION_SIGMAS = 6.0  # the fitted board must reproject within this many σ (RMS, both images)
@@ -115,7 +115,7 @@ def measure_detections(
             "mismatch",
         )
     sigma = float(pixel_sigma) if pixel_sigma is not None else max(float(np.sqrt(np.mean(epi**2))), 0.02)
-    tri = triangulate(camera, left, right, pixel_sigma=sigma)
+    tri = triangulate_ideal(camera, ul, ur, pixel_sigma=sigma, epipolar_px=epi)  # undistorted once, above
     # The epipolar constraint cannot tell one image given twice (zero disparity) or a swapped
     # pair from a real one: their rays meet at infinity or behind the cameras.
     depth_left, depth_right = tri.points[:, 2], camera.to_right(tri.points)[:, 2]

@@ -1,9 +1,10 @@
 """Two-view triangulation of matched corners with per-point covariance (camera frame, mm).
 
 Optimal (Hartley–Sturm) triangulation: the undistorted pixel pairs are first moved the least
-distance that makes them satisfy the epipolar constraint exactly (``cv2.correctMatches``), then
-intersected (``cv2.triangulatePoints``, exact for consistent pairs). Under isotropic Gaussian pixel
-noise this is the maximum-likelihood point. Its first-order covariance is the inverse Fisher
+distance that makes them satisfy the epipolar constraint exactly (:func:`correct_matches`, the
+minimiser ``cv2.correctMatches`` finds, by Kanatani's iterated correction), then intersected
+(``cv2.triangulatePoints``, exact for consistent pairs). Under isotropic Gaussian pixel noise this
+is the maximum-likelihood point. Its first-order covariance is the inverse Fisher
 information ``σ² (JᵀJ)⁻¹`` with ``J`` (4, 3) the Jacobian of the point's projection into both
 images: depth uncertainty comes out several times the lateral, growing with depth², as a stereo
 camera's does.
@@ -56,6 +57,43 @@ def projection_jacobian(camera: StereoCamera, points: Array) -> Array:
     return out
 
 
+def correct_matches(
+    F: Array, left: Array, right: Array, *, tol_px: float = 1e-9, max_iterations: int = 20
+) -> tuple[Array, Array]:
+    """The pixel pairs nearest to ``left``, ``right`` (N, 2) that satisfy ``x_rᵀ F x_l = 0`` exactly.
+
+    The same minimiser of ``|Δ_l|² + |Δ_r|²`` as ``cv2.correctMatches`` (Hartley–Sturm), found by
+    iterating the first-order (Sampson) correction about the corrected points (K. Kanatani,
+    Y. Sugaya, H. Niitsuma, "Triangulation from two views revisited: Hartley–Sturm vs. optimal
+    correction", BMVC 2008): quadratic convergence, 2–3 iterations to 1e-9 px for sub-pixel
+    corrections; it agrees with ``correctMatches`` to ~1e-12 px. Hand-written rather than OpenCV's
+    because ``correctMatches`` solves a degree-6 polynomial per point (≈ 1.3 ms for the board's 54
+    corners, most of a tracked frame's triangulation); this is ≈ 0.05 ms an iteration. Returns
+    ``(left_corrected, right_corrected)`` (N, 2), the same (undistorted) pixels as the input.
+    """
+    left, right = np.asarray(left, dtype=float), np.asarray(right, dtype=float)
+    (a, b, c), (d, e, f), (g, h, i) = (float(v) for v in F[0]), (float(v) for v in F[1]), (float(v) for v in F[2])
+    xl, yl, xr, yr = left[:, 0], left[:, 1], right[:, 0], right[:, 1]
+    # Corrections Δ (corrected = input − Δ), per coordinate: 1-D arrays keep numpy's per-call
+    # overhead (which dominates at 54 points) to a few operations an iteration.
+    dxl = dyl = dxr = dyr = np.zeros(len(left))
+    for _ in range(max_iterations):
+        cxl, cyl, cxr, cyr = xl - dxl, yl - dyl, xr - dxr, yr - dyr
+        gxr, gyr = a * cxl + b * cyl + c, d * cxl + e * cyl + f  # ∂(x̂_rᵀ F x̂_l)/∂x̂_r: F x̂_l
+        gxl, gyl = a * cxr + d * cyr + g, b * cxr + e * cyr + h  # ∂/∂x̂_l: Fᵀ x̂_r
+        value = cxr * gxr + cyr * gyr + g * cxl + h * cyl + i  # x̂_rᵀ F x̂_l
+        # The constraint linearised about the corrected points, evaluated at the input points,
+        # is zero for the least-norm Δ along the gradient.
+        target = value + gxl * dxl + gyl * dyl + gxr * dxr + gyr * dyr
+        lam = target / np.maximum(gxl * gxl + gyl * gyl + gxr * gxr + gyr * gyr, 1e-300)
+        new = lam * gxl, lam * gyl, lam * gxr, lam * gyr
+        step = max(float(np.max(np.abs(n - o), initial=0.0)) for n, o in zip(new, (dxl, dyl, dxr, dyr), strict=True))
+        dxl, dyl, dxr, dyr = new
+        if step < tol_px:
+            break
+    return np.column_stack([xl - dxl, yl - dyl]), np.column_stack([xr - dxr, yr - dyr])
+
+
 def triangulate(camera: StereoCamera, left_px: Array, right_px: Array, *, pixel_sigma: float = 0.1) -> Triangulation:
     """Triangulate matched distorted pixels (N, 2) of the left and right image.
 
@@ -63,11 +101,25 @@ def triangulate(camera: StereoCamera, left_px: Array, right_px: Array, *, pixel_
     """
     ul = camera.undistort_pixels(left_px, "left")
     ur = camera.undistort_pixels(right_px, "right")
+    return triangulate_ideal(camera, ul, ur, pixel_sigma=pixel_sigma)
+
+
+def triangulate_ideal(
+    camera: StereoCamera,
+    left_ideal: Array,
+    right_ideal: Array,
+    *,
+    pixel_sigma: float = 0.1,
+    epipolar_px: Array | None = None,
+) -> Triangulation:
+    """:func:`triangulate` of undistorted pixels (N, 2); ``epipolar_px`` (N,), their Sampson
+    distances, when the caller has them already."""
+    ul, ur = left_ideal, right_ideal
     F = camera.fundamental_matrix
-    epi = sampson_distance(F, ul, ur)
-    cl, cr = cv2.correctMatches(F, ul.reshape(1, -1, 2), ur.reshape(1, -1, 2))
+    epi = sampson_distance(F, ul, ur) if epipolar_px is None else epipolar_px
+    cl, cr = correct_matches(F, ul, ur)
     P1, P2 = camera.projection_matrices
-    Xh = cv2.triangulatePoints(P1, P2, cl.reshape(-1, 2).T, cr.reshape(-1, 2).T)
+    Xh = cv2.triangulatePoints(P1, P2, cl.T, cr.T)
     X = (Xh[:3] / Xh[3]).T
     J = projection_jacobian(camera, X)
     cov = pixel_sigma**2 * np.linalg.inv(np.swapaxes(J, 1, 2) @ J)

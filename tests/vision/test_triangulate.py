@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from calib_core.vision.triangulate import projection_jacobian, sampson_distance, triangulate
+from calib_core.vision.triangulate import correct_matches, projection_jacobian, sampson_distance, triangulate
 
 N_MC = 20000
 
@@ -114,6 +114,21 @@ def test_optimal_triangulation_beats_the_naive_one(stereo, cloud, noisy):
     rms_opt = np.sqrt(np.mean(np.sum((tri.points - X) ** 2, axis=1)))
     rms_naive = np.sqrt(np.mean(np.sum((naive - X) ** 2, axis=1)))
     assert rms_opt <= 1.001 * rms_naive, (rms_opt, rms_naive)
+
+
+def test_correct_matches_is_opencvs_optimal_correction(stereo, noisy):
+    """The iterated correction lands on cv2.correctMatches' (Hartley–Sturm) pixels, to 1e-8 px,
+    on the noisy cloud (σ 0.3 px) and with 3 px of noise; the pairs then satisfy the epipolar
+    constraint to rounding (Sampson distance < 1e-8 px)."""
+    F = stereo.fundamental_matrix
+    ul, ur = noisy[3].left_ideal, noisy[3].right_ideal
+    rng = np.random.default_rng(5)
+    for left, right in ((ul, ur), (ul + rng.normal(0, 3.0, ul.shape), ur + rng.normal(0, 3.0, ur.shape))):
+        cl, cr = correct_matches(F, left, right)
+        ol, orr = cv2.correctMatches(F, left.reshape(1, -1, 2), right.reshape(1, -1, 2))
+        assert np.abs(cl - ol.reshape(-1, 2)).max() < 1e-8
+        assert np.abs(cr - orr.reshape(-1, 2)).max() < 1e-8
+        assert sampson_distance(F, cl, cr).max() < 1e-8
 
 
 def test_sampson_distance_estimates_the_pixel_noise(noisy):
