@@ -103,9 +103,13 @@ class BoardTexture:
         σ is rounded to 0.1 texel (a few per cent of the usual 2–5 texels) so poses share blurs.
         """
         sigma = round(max(float(sigma_texels), 0.0), 1)
-        hit = self._blurred.get(sigma)
-        if hit is not None:
-            return hit
+        with _CACHE_LOCK:
+            hit = self._blurred.pop(sigma, None)
+            if hit is not None:
+                # Least recently used first: a board moving through depth revisits a few blurs
+                # (≈ 10 over the simulator's working range); each miss costs a 7–20 ms blur.
+                self._blurred[sigma] = hit
+                return hit
         pad = math.ceil(3.0 * sigma) + 1
         h, w = self.image.shape
         cov = np.zeros((h + 2 * pad, w + 2 * pad, 2), np.float32)
@@ -247,27 +251,38 @@ def _max_texel_stretch(M: Array, T: Array, texture: BoardTexture) -> float:
     With ``J`` the 2×2 Jacobian of the pinhole projection w.r.t. board mm at a point, the texels
     per pixel are the singular values of ``diag(texels/mm) · J⁻¹``; the largest (the most
     compressed direction, at the farthest point) decides the pre-filter so nothing aliases.
+    Scalar arithmetic with the closed-form singular values of a 2×2 matrix, not numpy: for five
+    points numpy's per-call overhead is all the cost (≈ 0.2 ms a view with ``np.linalg.svd``,
+    ≈ 0.1 ms vectorised, ≈ 0.02 ms like this).
     """
-    R, t = T[:3, :3], T[:3, 3]
-    hx, hy = texture.size_mm[0] / 2, texture.size_mm[1] / 2
-    board = np.array([[0, 0], [-hx, -hy], [hx, -hy], [-hx, hy], [hx, hy]], float)
-    X = board @ R[:, :2].T + t  # (5, 3) camera frame
+    (r00, r01, _), (r10, r11, _), (r20, r21, _) = T[:3, :3].tolist()
+    tx, ty, tz = T[:3, 3].tolist()
+    fx, fy = float(M[0, 0]), float(M[1, 1])
     sx, sy = texture.texels_per_mm
+    hx, hy = texture.size_mm[0] / 2, texture.size_mm[1] / 2
     worst = 0.0
-    for p in X:
-        if p[2] <= 1e-6:
+    for bx, by in ((0.0, 0.0), (-hx, -hy), (hx, -hy), (-hx, hy), (hx, hy)):
+        x, y, z = r00 * bx + r01 * by + tx, r10 * bx + r11 * by + ty, r20 * bx + r21 * by + tz  # camera frame
+        if z <= 1e-6:
             continue
-        # d(u, v)/d(x, y)_board for u = fx X/Z + cx, v = fy Y/Z + cy (skew ignored).
-        J = np.empty((2, 2))
-        for k in range(2):
-            d = R[:, k]
-            J[0, k] = M[0, 0] * (d[0] * p[2] - p[0] * d[2]) / p[2] ** 2
-            J[1, k] = M[1, 1] * (d[1] * p[2] - p[1] * d[2]) / p[2] ** 2
-        s = np.linalg.svd(J, compute_uv=False)
-        if s[-1] <= 1e-12:
-            continue  # seen edge-on here
-        worst = max(worst, float(np.linalg.svd(np.diag([sx, sy]) @ np.linalg.inv(J), compute_uv=False)[0]))
+        # d(u, v)/d(x, y)_board for u = fx X/Z + cx, v = fy Y/Z + cy (skew ignored); column k: board axis k.
+        z2 = z * z
+        j00, j01 = fx * (r00 * z - x * r20) / z2, fx * (r01 * z - x * r21) / z2
+        j10, j11 = fy * (r10 * z - y * r20) / z2, fy * (r11 * z - y * r21) / z2
+        det = j00 * j11 - j01 * j10
+        if abs(det) <= 1e-12 * _largest_singular_value(j00, j01, j10, j11):
+            continue  # smallest singular value ≈ 0: seen edge-on here
+        # diag(sx, sy) · J⁻¹ with J⁻¹ = [[j11, −j01], [−j10, j00]] / det
+        s = _largest_singular_value(sx * j11 / det, -sx * j01 / det, -sy * j10 / det, sy * j00 / det)
+        worst = max(worst, s)
     return worst
+
+
+def _largest_singular_value(a: float, b: float, c: float, d: float) -> float:
+    """Largest singular value of the 2×2 matrix ``[[a, b], [c, d]]``."""
+    f = a * a + b * b + c * c + d * d  # σ₁² + σ₂²
+    g = a * d - b * c  # σ₁ σ₂
+    return math.sqrt((f + math.sqrt(max(f * f - 4 * g * g, 0.0))) / 2)
 
 
 # ----------------------------------------------------------------------------------- render
@@ -328,13 +343,20 @@ def render_view(
 
 def _finish(image: np.ndarray, blur_sigma_px: float, noise_sigma: float, noise: np.ndarray | None) -> np.ndarray:
     """Optical blur, then ``noise_sigma`` × unit ``noise`` (same shape), rounded to uint8."""
-    if blur_sigma_px > 0:
-        image = cv2.GaussianBlur(image, (0, 0), blur_sigma_px)
+    return _add_noise(_blur(image, blur_sigma_px), noise_sigma, noise)
+
+
+def _blur(image: np.ndarray, blur_sigma_px: float) -> np.ndarray:
+    """The optical (lens + sensor) Gaussian blur of a float32 image, σ in pixels (a new array)."""
+    return cv2.GaussianBlur(image, (0, 0), blur_sigma_px) if blur_sigma_px > 0 else image.copy()
+
+
+def _add_noise(image: np.ndarray, noise_sigma: float, noise: np.ndarray | None) -> np.ndarray:
+    """``image + noise_sigma · noise`` rounded to the nearest grey level and saturated, uint8."""
     if noise is not None and noise_sigma > 0:
-        image += noise * np.float32(noise_sigma)
-    image += np.float32(0.5)  # round, not truncate, in the conversion below
-    np.clip(image, 0.0, 255.0, out=image)
-    return image.astype(np.uint8)
+        # One OpenCV pass (sum, rounding, saturation) instead of four numpy passes.
+        return cv2.addWeighted(image, 1.0, noise, float(noise_sigma), 0.0, dtype=cv2.CV_8U)
+    return np.clip(image + np.float32(0.5), 0.0, 255.0).astype(np.uint8)  # + ½: round, not truncate
 
 
 def _prepare(camera: StereoCamera, side: str, T: Array, texture: BoardTexture):
@@ -373,17 +395,17 @@ def _composite(camera: StereoCamera, side: str, prepared, bg: np.ndarray, levels
         wgt = grid[..., 0] * np.float32(G[2, 0]) + grid[..., 1] * np.float32(G[2, 1]) + np.float32(G[2, 2])
         maps[wgt <= 1e-9] = -1e4  # far outside the texture: coverage 0
     sampled = cv2.remap(cov, maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    alpha = sampled[..., 1]
+    rho_alpha, alpha = cv2.split(sampled)
     black, white = (float(v) for v in levels)
+    # bg (1 − α) + black α + (white − black) ρα, with ρα the premultiplied reflectance; the back
+    # of the board is BACK_GREY card. OpenCV's element-wise operations: one pass each, fewer
+    # than numpy's temporaries on the strided channel views.
     if front:
-        # bg (1 − α) + black α + (white − black) ρα, with ρα the premultiplied reflectance.
-        image = (np.float32(black) - bg) * alpha
-        image += bg
-        image += np.float32(white - black) * sampled[..., 0]
+        image = cv2.addWeighted(rho_alpha, white - black, alpha, black, 0.0)
     else:
-        image = (np.float32(BACK_GREY) - bg) * alpha
-        image += bg
-    return image
+        image = cv2.multiply(alpha, BACK_GREY)
+    image = cv2.add(image, bg)
+    return cv2.subtract(image, cv2.multiply(bg, alpha), dst=image)
 
 
 class LiveRenderer:
@@ -392,7 +414,9 @@ class LiveRenderer:
     The background outside the board is rendered once per camera — blurred, with noise drawn
     once — and only a window around the board is rendered per frame (blur and fresh noise from a
     :class:`NoiseBank` inside it). Inside the window the pixels are :func:`render_view`'s; outside
-    it the noise is frozen, which no detector or tracker looks at. Statistics over many frames
+    it the noise is frozen, which no detector or tracker looks at. While the board stands still
+    (the same ``T_camera_platform``, bit for bit) the blurred window is reused and only the noise
+    is drawn afresh: the pixels are those a new render would give. Statistics over many frames
     (tests, benchmarks) use :func:`render_pair`.
     """
 
@@ -407,40 +431,61 @@ class LiveRenderer:
         self.levels = options.get("levels", DEFAULT_LEVELS)
         self.bg = default_background(w, h)
         self.static = {side: self._finish(self.bg.copy(), fresh=True) for side in ("left", "right")}
+        # Per side: (the pose's bytes, its blurred window without noise, where it goes), see _window.
+        self._last: dict[str, tuple[bytes, np.ndarray | None, tuple[int, int, int, int] | None]] = {}
 
     def _finish(self, image: np.ndarray, *, fresh: bool = False) -> np.ndarray:
         """:func:`_finish` with fresh noise (the static background, once) or from the bank."""
-        noise = None
-        if self.noise_sigma > 0:
-            noise = (
-                self.rng.standard_normal(image.shape, dtype=np.float32)
-                if fresh
-                else self.noise.draw(self.rng, image.shape)
-            )
-        return _finish(image, self.blur, self.noise_sigma, noise)
+        return _add_noise(_blur(image, self.blur), self.noise_sigma, self._noise(image.shape, fresh=fresh))
 
-    def render(self, T_camera_platform: Array, side: str) -> np.ndarray:
-        _, _, T_side_left = _side_parameters(self.camera, side)
-        T = T_side_left @ np.asarray(T_camera_platform, dtype=float)
+    def _noise(self, shape: tuple[int, int], *, fresh: bool = False) -> np.ndarray | None:
+        if self.noise_sigma <= 0:
+            return None
+        return self.rng.standard_normal(shape, dtype=np.float32) if fresh else self.noise.draw(self.rng, shape)
+
+    def _window(self, T: Array, side: str) -> tuple[np.ndarray | None, tuple[int, int, int, int] | None]:
+        """``(blurred, box)``: the board's window of one view, blurred, before noise (float32), and
+        where it goes in the image, ``(x0, y0, x1, y1)``; ``box`` None: ``blurred`` is the whole
+        image; ``blurred`` None: the board is invisible (the static background)."""
         prepared = _prepare(self.camera, side, T, self.texture)
-        window = None if prepared is None else _board_window(self.camera, side, T, *prepared[:2])
+        if prepared is None:
+            return None, None
+        window = _board_window(self.camera, side, T, *prepared[:2])
         if window is None:
-            if prepared is None:
-                return self.static[side].copy()
-            return self._finish(_composite(self.camera, side, prepared, self.bg, self.levels, None))
+            return _blur(_composite(self.camera, side, prepared, self.bg, self.levels, None), self.blur), None
         w, h = self.camera.image_size
         pad = math.ceil(3 * self.blur) + 2  # the blur reaches this far out of the window
         x0, y0, x1, y1 = window
         X0, Y0, X1, Y1 = max(x0 - pad, 0), max(y0 - pad, 0), min(x1 + pad, w), min(y1 + pad, h)
-        patch = self._finish(_composite(self.camera, side, prepared, self.bg, self.levels, (X0, Y0, X1, Y1)))
-        out = self.static[side].copy()
+        blurred = _blur(_composite(self.camera, side, prepared, self.bg, self.levels, (X0, Y0, X1, Y1)), self.blur)
         # Keep the padded patch's inside only where the blur saw real neighbours (image borders are real).
         ix0, iy0 = (x0 if X0 > 0 else 0), (y0 if Y0 > 0 else 0)
         ix1, iy1 = (x1 if X1 < w else w), (y1 if Y1 < h else h)
-        out[iy0:iy1, ix0:ix1] = patch[iy0 - Y0 : iy1 - Y0, ix0 - X0 : ix1 - X0]
+        return blurred[iy0 - Y0 : iy1 - Y0, ix0 - X0 : ix1 - X0], (ix0, iy0, ix1, iy1)
+
+    def render(self, T_camera_platform: Array, side: str) -> np.ndarray:
+        """One view (height, width) uint8 of the board at ``T_camera_platform`` (4, 4), left camera frame."""
+        T_cp = np.asarray(T_camera_platform, dtype=float)
+        key = T_cp.tobytes()
+        last = self._last.get(side)
+        if last is not None and last[0] == key:
+            _, blurred, box = last
+        else:
+            _, _, T_side_left = _side_parameters(self.camera, side)
+            blurred, box = self._window(T_side_left @ T_cp, side)
+            self._last[side] = (key, blurred, box)
+        if blurred is None:
+            return self.static[side].copy()
+        noisy = _add_noise(blurred, self.noise_sigma, self._noise(blurred.shape))
+        if box is None:
+            return noisy
+        x0, y0, x1, y1 = box
+        out = self.static[side].copy()
+        out[y0:y1, x0:x1] = noisy
         return out
 
     def render_pair(self, T_camera_platform: Array) -> tuple[np.ndarray, np.ndarray]:
+        """``(left, right)`` uint8 images of the board at ``T_camera_platform`` (4, 4)."""
         return self.render(T_camera_platform, "left"), self.render(T_camera_platform, "right")
 
 
@@ -474,14 +519,8 @@ def _board_window(
     box around it grows by 3 px. None (sample every pixel) when part of the outline is at or
     behind the camera plane, where a box of projections means nothing.
     """
-    h_tex, w_tex = coverage.shape[:2]
-    s = np.linspace(-1.0, 1.0, 17)  # 16 segments per edge: distortion bends the edges
-    u = np.concatenate([s, s, -np.ones_like(s), np.ones_like(s)])
-    v = np.concatenate([-np.ones_like(s), np.ones_like(s), s, s])
-    tex = np.stack([(u + 1) / 2 * w_tex - 0.5, (v + 1) / 2 * h_tex - 0.5], axis=1)
-    A = np.vstack([affine, [0.0, 0.0, 1.0]])
-    xy = (np.linalg.inv(A) @ np.column_stack([tex, np.ones(len(tex))]).T)[:2].T  # board mm
-    pts = np.column_stack([xy, np.zeros(len(xy))]) @ T[:3, :3].T + T[:3, 3]
+    xy = _texture_outline_mm(coverage.shape[:2], affine)
+    pts = xy @ T[:3, :2].T + T[:3, 3]  # z = 0 on the board
     if pts[:, 2].min() <= 1.0:
         return None
     M, D, _ = _side_parameters(camera, side)
@@ -494,6 +533,33 @@ def _board_window(
     if x1 <= x0 or y1 <= y0:
         return (0, 0, 1, 1)  # off the image: one pixel (the background everywhere else)
     return int(x0), int(y0), int(x1), int(y1)
+
+
+_OUTLINES: dict[tuple, np.ndarray] = {}
+
+
+def _texture_outline_mm(shape: tuple[int, int], affine: Array) -> np.ndarray:
+    """Points (68, 2) along the outline of a (padded) texture of ``shape`` (H, W), in board mm.
+
+    16 segments per edge (distortion bends the edges in the image); cached per texture, as the
+    few array constructions cost more than the projection they feed.
+    """
+    key = (*shape, affine.tobytes())
+    hit = _OUTLINES.get(key)
+    if hit is None:
+        h_tex, w_tex = shape
+        s = np.linspace(-1.0, 1.0, 17)
+        u = np.concatenate([s, s, -np.ones_like(s), np.ones_like(s)])
+        v = np.concatenate([-np.ones_like(s), np.ones_like(s), s, s])
+        tex = np.stack([(u + 1) / 2 * w_tex - 0.5, (v + 1) / 2 * h_tex - 0.5], axis=1)
+        A = np.vstack([affine, [0.0, 0.0, 1.0]])
+        hit = (np.linalg.inv(A) @ np.column_stack([tex, np.ones(len(tex))]).T)[:2].T
+        hit.setflags(write=False)
+        with _CACHE_LOCK:
+            if len(_OUTLINES) >= 64:
+                _OUTLINES.pop(next(iter(_OUTLINES)), None)
+            _OUTLINES[key] = hit
+    return hit
 
 
 def render_pair(
