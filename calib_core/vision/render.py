@@ -12,14 +12,16 @@ Method (inverse mapping, so every output pixel is computed exactly once):
    ``cv2.undistortPoints`` over the full pixel grid, cached per camera side (~0.3 s once);
 2. the ray meets the board plane where ``[x, y, 1] ∝ [r1 r2 t]⁻¹ (x_n, y_n, 1)`` (the inverse of the
    plane-to-image homography without ``K``, which ``undistortPoints`` has already removed); composed
-   with the board-mm → texture-px affine map it is one 3×3 homography, applied by
+   with the board-mm → profile-bin affine map it is one 3×3 homography, applied by
    ``cv2.perspectiveTransform``;
-3. one ``cv2.remap`` (bilinear) samples a pre-filtered texture; the texture is 3–8× finer than
-   the image, so it is first low-passed with a Gaussian of ``ANTIALIAS_SIGMA`` image pixels
-   (measured in texels at the board's most compressed point), which removes the aliasing of
-   point sampling without moving any edge (a symmetric kernel keeps every saddle point in place);
+3. the board is point-sampled there after a low-pass with a Gaussian of ``ANTIALIAS_SIGMA`` image
+   pixels (measured in texels at the board's most compressed point), which removes the aliasing
+   of point sampling without moving any edge (a symmetric kernel keeps every saddle point in
+   place). The board and the kernel are separable, so the low-passed board is a product of 1-D
+   low-passed profiles (:class:`BoardProfiles`, a quarter texel per bin), looked up by two
+   ``cv2.remap`` calls on 1-row images;
 4. blend with the background by coverage (anti-aliased board outline), optical blur, additive
-   Gaussian noise, clip, ``uint8``.
+   Gaussian noise, rounding to ``uint8``.
 
 Exactness: the corners found by ``cv2.findChessboardCornersSB`` in these images agree with
 ``StereoCamera.project`` of the true corners to ≈ 0.05 px RMS (0.2 px max, the detector's own
@@ -44,20 +46,22 @@ from .camera import StereoCamera
 
 ANTIALIAS_SIGMA = 0.4
 """Pre-filter σ, in output pixels (0.29 px would be a one-pixel box). Measured on the 8 test poses
-(noise 0, optical blur 0.3 px; corner error vs ``StereoCamera.project``, RMS / max px):
+(noise 0, optical blur 0.3 px; corner error vs ``StereoCamera.project``, RMS / max px; the
+board's 1-D profiles, and in brackets where it differed by more than 0.005 px the bilinearly
+sampled 2-D texture this renderer used before):
 
 =====  ============================  ===================================
 σ      ``findChessboardCornersSB``   SB + ``cornerSubPix`` (11×11 window)
 =====  ============================  ===================================
-0      0.15 / 0.52 (aliased edges)   0.19 / 0.52
-0.2    0.08 / 0.27                   0.09 / 0.27
-0.4    0.05 / 0.20                   0.045 / 0.11
-0.5    0.05 / 0.27                   0.035 / 0.07
+0      0.18 / 0.68 (aliased edges)   0.23 / 0.63
+0.2    0.08 / 0.31 (0.27)            0.10 / 0.27
+0.4    0.05 / 0.20                   0.045 / 0.12 (0.11)
+0.5    0.05 / 0.21 (0.27)            0.035 / 0.07
 =====  ============================  ===================================
 
 Above 0.4 the aliasing is gone (cornerSubPix keeps improving), but the SB detector, which prefers
 sharp edges, starts to lose accuracy at the outer corners (max 0.38 px at σ 0.5 with the default
-0.6 px optical blur): 0.4 is the compromise."""
+0.6 px optical blur, with the 2-D texture): 0.4 is the compromise."""
 
 DEFAULT_LEVELS = (30.0, 220.0)
 """Grey levels of a black and a white square (printed paper under even light, not 0 and 255)."""
@@ -65,7 +69,7 @@ DEFAULT_LEVELS = (30.0, 220.0)
 BACK_GREY = 128.0
 """Grey level of the back of the board (plain card: no pattern to detect)."""
 
-_MAX_CACHED_BLURS = 8  # per texture; each is a few MB
+_MAX_CACHED_PROFILES = 64  # per texture; each is ≈ 50 kB
 _CACHE_LOCK = threading.Lock()  # the caches are shared, e.g. by a tracking thread and the main one
 
 
@@ -87,43 +91,83 @@ class BoardTexture:
     cols: int
     square_mm: float
     size_mm: tuple[float, float]
-    _blurred: dict = field(default_factory=dict, repr=False, compare=False)
+    _profiles: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def texels_per_mm(self) -> tuple[float, float]:
         """Texture scale along x and y (texels per mm; equal up to the rounding of the size)."""
         return float(self.affine[0, 0]), float(self.affine[1, 1])
 
-    def prefiltered(self, sigma_texels: float) -> tuple[np.ndarray, Array]:
-        """``(coverage, affine)``: the texture low-passed by a Gaussian of ``sigma_texels``.
+    def profiles(self, sigma_texels: float) -> BoardProfiles:
+        """The board low-passed by a Gaussian of ``sigma_texels``, as 1-D profiles (see :class:`BoardProfiles`).
 
-        ``coverage`` (H', W', 2) float32 holds (reflectance · α, α) with α = 1 on the board and 0
-        on a zero padding wide enough for the blur's tails (premultiplied, so the board's outline
-        blends with the background correctly); ``affine`` (2, 3) maps board mm to its pixels.
-        σ is rounded to 0.1 texel (a few per cent of the usual 2–5 texels) so poses share blurs.
+        σ is rounded to 0.1 texel (a few per cent of the usual 2–5 texels) so poses share
+        profiles; a few dozen are cached (≈ 50 kB each, ≈ 1 ms to compute).
         """
         sigma = round(max(float(sigma_texels), 0.0), 1)
         with _CACHE_LOCK:
-            hit = self._blurred.pop(sigma, None)
+            hit = self._profiles.pop(sigma, None)
             if hit is not None:
-                # Least recently used first: a board moving through depth revisits a few blurs
-                # (≈ 10 over the simulator's working range); each miss costs a 7–20 ms blur.
-                self._blurred[sigma] = hit
+                self._profiles[sigma] = hit  # least recently used first
                 return hit
-        pad = math.ceil(3.0 * sigma) + 1
-        h, w = self.image.shape
-        cov = np.zeros((h + 2 * pad, w + 2 * pad, 2), np.float32)
-        cov[pad : pad + h, pad : pad + w, 0] = self.image / np.float32(255.0)
-        cov[pad : pad + h, pad : pad + w, 1] = 1.0
-        if sigma >= 0.3:  # below that bilinear interpolation is already smooth enough
-            cov = cv2.GaussianBlur(cov, (0, 0), sigma, borderType=cv2.BORDER_CONSTANT)
-        affine = self.affine.copy()
-        affine[:, 2] += pad
+        hit = _board_profiles(self, sigma)
         with _CACHE_LOCK:
-            if len(self._blurred) >= _MAX_CACHED_BLURS:
-                self._blurred.pop(next(iter(self._blurred)), None)
-            self._blurred[sigma] = (cov, affine)
-        return cov, affine
+            if len(self._profiles) >= _MAX_CACHED_PROFILES:
+                self._profiles.pop(next(iter(self._profiles)), None)
+            self._profiles[sigma] = hit
+        return hit
+
+
+@dataclass(frozen=True)
+class BoardProfiles:
+    """The low-passed board as products of 1-D profiles, one per board axis.
+
+    The board is separable: its outline's coverage is ``α(x, y) = a_x(x) a_y(y)`` and its black
+    area ``e_x(x) e_y(y) + o_x(x) o_y(y)`` (even and odd squares along each axis, as
+    :func:`board_texture` rasterises it), so a Gaussian low-pass — a separable kernel — of either
+    is the product of the 1-D low-passed profiles. ``along_x`` (1, Nx, 3) and ``along_y``
+    (1, Ny, 3) float32 hold ``(a, e, o)`` per bin of ``1 / (PROFILE_BINS_PER_TEXEL · texels/mm)``
+    mm, zero beyond the outline padded for the blur's tails; ``affine`` (2, 3) maps board mm
+    ``(x, y, 1)`` to ``(bin along x, bin along y)`` (OpenCV convention: 0 is a bin's centre).
+    Then, premultiplied by coverage, the reflectance is ``ρα = α − (e_x e_y + o_x o_y)``.
+    """
+
+    along_x: np.ndarray
+    along_y: np.ndarray
+    affine: Array
+    half_extent_mm: tuple[float, float]  # the padded outline: |x|, |y| ≤ these where coverage > 0
+
+
+PROFILE_BINS_PER_TEXEL = 4
+"""Profile bins per texel of :class:`BoardTexture`: linear interpolation between bins a quarter
+texel apart is exact to ~1e-3 of the board's contrast after the low-pass (σ ≥ 1 texel at the
+simulator's distances), against ~1e-2 for bilinear sampling of the texture itself."""
+
+
+def _board_profiles(texture: BoardTexture, sigma_texels: float) -> BoardProfiles:
+    """:meth:`BoardTexture.profiles` without the cache."""
+    tables, offsets, half_extents = [], [], []
+    for axis, n_squares in ((0, texture.cols + 1), (1, texture.rows + 1)):
+        bins_per_mm = PROFILE_BINS_PER_TEXEL * texture.texels_per_mm[axis]
+        half = texture.size_mm[axis] / 2
+        pad_bins = PROFILE_BINS_PER_TEXEL * (math.ceil(3.0 * sigma_texels) + 1)
+        n = 2 * (math.ceil(half * bins_per_mm) + pad_bins)
+        lo = -n / 2 / bins_per_mm  # board mm of the first bin's left edge
+        edges = lo + np.arange(n + 1) / bins_per_mm
+        even, odd = _square_measure(edges, -n_squares / 2 * texture.square_mm, n_squares, texture.square_mm)
+        outline = np.diff(np.clip(edges, -half, half))
+        table = np.stack([outline, even, odd], axis=-1)[None].astype(np.float32) * np.float32(bins_per_mm)
+        sigma_bins = PROFILE_BINS_PER_TEXEL * sigma_texels
+        if sigma_bins > 0.2:
+            k = 2 * math.ceil(4.0 * sigma_bins) + 1  # a kernel along the profile only (height 1)
+            table = cv2.GaussianBlur(table, (k, 1), sigma_bins, borderType=cv2.BORDER_CONSTANT)
+        table.setflags(write=False)
+        tables.append(table)
+        offsets.append(-lo * bins_per_mm - 0.5)
+        half_extents.append(-lo)
+    sx, sy = (PROFILE_BINS_PER_TEXEL * v for v in texture.texels_per_mm)
+    affine = np.array([[sx, 0.0, offsets[0]], [0.0, sy, offsets[1]]])
+    return BoardProfiles(tables[0], tables[1], affine, (half_extents[0], half_extents[1]))
 
 
 def _square_measure(edges: np.ndarray, first: float, n: int, square: float) -> tuple[np.ndarray, np.ndarray]:
@@ -326,7 +370,7 @@ def render_view(
     if prepared is None:
         image = bg.copy()  # the plane passes through the camera centre: seen edge-on, invisible
     else:
-        window = _board_window(camera, side, T, *prepared[:2]) if crop else None
+        window = _board_window(camera, side, T, prepared[0]) if crop else None
         patch = _composite(camera, side, prepared, bg, levels, window)
         if window is None:
             image = patch
@@ -360,8 +404,9 @@ def _add_noise(image: np.ndarray, noise_sigma: float, noise: np.ndarray | None) 
 
 
 def _prepare(camera: StereoCamera, side: str, T: Array, texture: BoardTexture):
-    """``(coverage, affine, G, front)`` for the platform pose ``T`` in this camera, or None when
-    the board's plane passes through the camera centre (seen edge-on: invisible)."""
+    """``(profiles, G, front)`` for the platform pose ``T`` in this camera, or None when the
+    board's plane passes through the camera centre (seen edge-on: invisible). ``G`` (3, 3) maps a
+    normalised ray to the profiles' bins (homogeneous); ``front``: the printed side is seen."""
     M, _, _ = _side_parameters(camera, side)
     r1, r2, r3, t = T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3]
     # The plane z = 0 maps to the camera as X = [r1 r2 t] (x, y, 1); invert it for the rays.
@@ -371,17 +416,32 @@ def _prepare(camera: StereoCamera, side: str, T: Array, texture: BoardTexture):
     distance = float(r3 @ t)
     if abs(distance) < 1e-6 * max(float(np.linalg.norm(t)), 1.0):
         return None
-    sigma_tex = ANTIALIAS_SIGMA * _max_texel_stretch(M, T, texture)
-    cov, affine = texture.prefiltered(sigma_tex)
-    A = np.vstack([affine, [0.0, 0.0, 1.0]])
-    G = A @ np.linalg.inv(B)  # normalised ray → texture pixel (homogeneous)
-    return cov, affine, G, distance > 0.0
+    profiles = texture.profiles(ANTIALIAS_SIGMA * _max_texel_stretch(M, T, texture))
+    A = np.vstack([profiles.affine, [0.0, 0.0, 1.0]])
+    G = A @ np.linalg.inv(B)  # normalised ray → profile bins (homogeneous)
+    return profiles, G, distance > 0.0
+
+
+_ZEROS: dict[tuple[int, int], np.ndarray] = {}
+
+
+def _zeros(shape: tuple[int, int]) -> np.ndarray:
+    """A read-only float32 array of zeros (the row map of a 1-row :func:`cv2.remap`), cached."""
+    z = _ZEROS.get(shape)
+    if z is None:
+        z = np.zeros(shape, np.float32)
+        z.setflags(write=False)
+        with _CACHE_LOCK:
+            if len(_ZEROS) >= 16:
+                _ZEROS.pop(next(iter(_ZEROS)), None)
+            _ZEROS[shape] = z
+    return z
 
 
 def _composite(camera: StereoCamera, side: str, prepared, bg: np.ndarray, levels, window) -> np.ndarray:
     """The board over the background (float32, before blur and noise), inside ``window`` =
     ``(x0, y0, x1, y1)`` pixels (None: the whole image); ``bg`` is the whole background."""
-    cov, _, G, front = prepared
+    profiles, G, front = prepared
     grid, box = _grid_and_box(camera, side)
     if window is not None:
         x0, y0, x1, y1 = window
@@ -389,19 +449,24 @@ def _composite(camera: StereoCamera, side: str, prepared, bg: np.ndarray, levels
     maps = cv2.perspectiveTransform(grid, G)
     # The third homogeneous coordinate of G·(x_n, y_n, 1) is 1/depth of the hit point (the
     # affine A leaves it alone): rays with w ≤ 0 hit the plane behind the camera, and
-    # perspectiveTransform would still return a (mirrored) texture point for them.
+    # perspectiveTransform would still return a (mirrored) board point for them.
     # w is linear in (x_n, y_n), so its minimum over the grid's bounding box is at a corner.
     if (box @ G[2]).min() <= 1e-9:
         wgt = grid[..., 0] * np.float32(G[2, 0]) + grid[..., 1] * np.float32(G[2, 1]) + np.float32(G[2, 2])
-        maps[wgt <= 1e-9] = -1e4  # far outside the texture: coverage 0
-    sampled = cv2.remap(cov, maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    rho_alpha, alpha = cv2.split(sampled)
+        maps[wgt <= 1e-9] = -1e4  # far outside the board: coverage 0
+    # Each pixel's board point looks up the two 1-D profiles (linear interpolation by cv2.remap
+    # on a 1-row image; zero beyond them): a few kB that stay in cache, where sampling a 2-D
+    # texture 3–8× finer than the image missed the cache on almost every pixel (2–3× slower).
+    u, v = cv2.split(maps)
+    zeros = _zeros(u.shape)
+    along_x = cv2.remap(profiles.along_x, u, zeros, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    along_y = cv2.remap(profiles.along_y, v, zeros, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    alpha, even, odd = cv2.split(cv2.multiply(along_x, along_y))  # α, e_x e_y, o_x o_y
     black, white = (float(v) for v in levels)
-    # bg (1 − α) + black α + (white − black) ρα, with ρα the premultiplied reflectance; the back
-    # of the board is BACK_GREY card. OpenCV's element-wise operations: one pass each, fewer
-    # than numpy's temporaries on the strided channel views.
+    # bg (1 − α) + black α + (white − black) ρα, with ρα = α − (e_x e_y + o_x o_y) the
+    # premultiplied reflectance; the back of the board is BACK_GREY card.
     if front:
-        image = cv2.addWeighted(rho_alpha, white - black, alpha, black, 0.0)
+        image = cv2.addWeighted(alpha, white, cv2.add(even, odd), black - white, 0.0)
     else:
         image = cv2.multiply(alpha, BACK_GREY)
     image = cv2.add(image, bg)
@@ -450,7 +515,7 @@ class LiveRenderer:
         prepared = _prepare(self.camera, side, T, self.texture)
         if prepared is None:
             return None, None
-        window = _board_window(self.camera, side, T, *prepared[:2])
+        window = _board_window(self.camera, side, T, prepared[0])
         if window is None:
             return _blur(_composite(self.camera, side, prepared, self.bg, self.levels, None), self.blur), None
         w, h = self.camera.image_size
@@ -510,16 +575,16 @@ class NoiseBank:
 
 
 def _board_window(
-    camera: StereoCamera, side: str, T: Array, coverage: np.ndarray, affine: Array
+    camera: StereoCamera, side: str, T: Array, profiles: BoardProfiles
 ) -> tuple[int, int, int, int] | None:
-    """Pixel box ``(x0, y0, x1, y1)`` holding every pixel whose ray can hit the (padded) texture.
+    """Pixel box ``(x0, y0, x1, y1)`` holding every pixel whose ray can hit the (padded) board.
 
-    The texture's outline (its padded coverage array, board mm through ``affine``⁻¹) is sampled
-    along its edges, moved into this camera by ``T`` and projected with the lens distortion; the
-    box around it grows by 3 px. None (sample every pixel) when part of the outline is at or
-    behind the camera plane, where a box of projections means nothing.
+    The profiles' outline (``half_extent_mm``, where coverage ends) is sampled along its edges,
+    moved into this camera by ``T`` and projected with the lens distortion; the box around it
+    grows by 3 px. None (sample every pixel) when part of the outline is at or behind the camera
+    plane, where a box of projections means nothing.
     """
-    xy = _texture_outline_mm(coverage.shape[:2], affine)
+    xy = _outline_mm(profiles.half_extent_mm)
     pts = xy @ T[:3, :2].T + T[:3, 3]  # z = 0 on the board
     if pts[:, 2].min() <= 1.0:
         return None
@@ -535,30 +600,24 @@ def _board_window(
     return int(x0), int(y0), int(x1), int(y1)
 
 
-_OUTLINES: dict[tuple, np.ndarray] = {}
+_OUTLINES: dict[tuple[float, float], np.ndarray] = {}
 
 
-def _texture_outline_mm(shape: tuple[int, int], affine: Array) -> np.ndarray:
-    """Points (68, 2) along the outline of a (padded) texture of ``shape`` (H, W), in board mm.
-
-    16 segments per edge (distortion bends the edges in the image); cached per texture, as the
-    few array constructions cost more than the projection they feed.
-    """
-    key = (*shape, affine.tobytes())
-    hit = _OUTLINES.get(key)
+def _outline_mm(half_extent_mm: tuple[float, float]) -> np.ndarray:
+    """Points (68, 2) along the rectangle ``|x| ≤ hx, |y| ≤ hy`` (board mm), 16 segments per edge
+    (distortion bends the edges in the image); cached, as the few array constructions cost more
+    than the projection they feed."""
+    hit = _OUTLINES.get(half_extent_mm)
     if hit is None:
-        h_tex, w_tex = shape
         s = np.linspace(-1.0, 1.0, 17)
         u = np.concatenate([s, s, -np.ones_like(s), np.ones_like(s)])
         v = np.concatenate([-np.ones_like(s), np.ones_like(s), s, s])
-        tex = np.stack([(u + 1) / 2 * w_tex - 0.5, (v + 1) / 2 * h_tex - 0.5], axis=1)
-        A = np.vstack([affine, [0.0, 0.0, 1.0]])
-        hit = (np.linalg.inv(A) @ np.column_stack([tex, np.ones(len(tex))]).T)[:2].T
+        hit = np.stack([u * half_extent_mm[0], v * half_extent_mm[1]], axis=1)
         hit.setflags(write=False)
         with _CACHE_LOCK:
             if len(_OUTLINES) >= 64:
                 _OUTLINES.pop(next(iter(_OUTLINES)), None)
-            _OUTLINES[key] = hit
+            _OUTLINES[half_extent_mm] = hit
     return hit
 
 
