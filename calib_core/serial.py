@@ -8,6 +8,7 @@ serial base frame at the zero configuration: a revolute joint about unit axis ``
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -47,10 +48,15 @@ class SerialArm:
     def dof(self) -> int:
         return len(self.joints)
 
-    @property
+    @cached_property
     def screws(self) -> Array:
-        """Screw axes ``(n, 6)`` in the serial base frame, one row per joint."""
-        return np.stack([j.screw for j in self.joints])
+        """Screw axes ``(n, 6)`` in the serial base frame, one row per joint (read-only).
+
+        Computed once: the arm is immutable, and rebuilding them (a cross product and two
+        concatenations per joint) was a third of a single pose's forward kinematics."""
+        S = np.stack([j.screw for j in self.joints])
+        S.setflags(write=False)
+        return S
 
     @property
     def limits(self) -> Array:
