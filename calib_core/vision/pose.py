@@ -31,21 +31,26 @@ class PoseEstimate:
     iterations: int
 
 
-def _gauss_newton(residual_and_jacobian, T: Array, max_iterations: int = 20) -> tuple[Array, Array, Array, int]:
-    """Minimise ``|r(T)|²`` over left perturbations ``T ← exp(δ^) T``; returns T, r, J, iterations."""
-    r, J = residual_and_jacobian(T)
+def _gauss_newton(normal_equations, T: Array, max_iterations: int = 20) -> tuple[Array, float, Array, int]:
+    """Minimise a sum of squares ``c(T) = |r(T)|²`` over left perturbations ``T ← exp(δ^) T``.
+
+    ``normal_equations(T)`` returns ``(c, H, g)`` with ``H = JᵀJ`` (6, 6) and ``g = Jᵀr`` (6,)
+    for the residuals' Jacobian ``J`` w.r.t. ``δ``: the callers form them directly, without the
+    residual vector, when that is cheaper. Returns T, c, H (at T) and the iterations.
+    """
+    c, H, g = normal_equations(T)
     it = 0
     for it in range(1, max_iterations + 1):
-        H = J.T @ J
-        delta = -np.linalg.solve(H, J.T @ r)
+        delta = -np.linalg.solve(H, g)
         T_new = se3.exp_se3(delta) @ T
-        r_new, J_new = residual_and_jacobian(T_new)
-        if r_new @ r_new > r @ r:  # at the minimum to rounding
+        c_new, H_new, g_new = normal_equations(T_new)
+        if c_new > c:  # at the minimum to rounding
             break
-        T, r, J = T_new, r_new, J_new
-        if delta @ H @ delta < 1e-12:
+        step = delta @ H @ delta
+        T, c, H, g = T_new, c_new, H_new, g_new
+        if step < 1e-12:
             break
-    return T, r, J, it
+    return T, c, H, it
 
 
 def pose_from_points(pattern: Array, points: Array, covariance: Array | None = None) -> PoseEstimate:
@@ -61,18 +66,28 @@ def pose_from_points(pattern: Array, points: Array, covariance: Array | None = N
         J = np.concatenate([np.broadcast_to(np.eye(3), (len(points), 3, 3)), -se3.hat(points - res)], axis=2)
         cov = sigma2 * np.linalg.inv(np.einsum("kia,kib->ab", J, J))
         return PoseEstimate(T0, cov, float(np.sqrt(np.mean(np.sum(res**2, axis=1)))), 0)
-    L = np.linalg.cholesky(np.linalg.inv(covariance))  # Σ⁻¹ = L Lᵀ, whitening W = Lᵀ
-    W = np.swapaxes(L, 1, 2)
+    info = np.linalg.inv(covariance)  # Λ_k = Σ_k⁻¹ (N, 3, 3)
+    info_sum = info.sum(axis=0)
 
-    def rj(T):
+    def normal_equations(T):
+        # Mahalanobis residuals e_k = y_k − p_k, y_k = T x_k, with ∂y/∂δ = [I, −hat(y)]:
+        # c = Σ eᵀΛe, H = Σ [I, −ŷ]ᵀ Λ [I, −ŷ], g = Σ [I, −ŷ]ᵀ Λ e — the whitened residuals'
+        # JᵀJ and Jᵀr, summed per corner (3 × 3 blocks) instead of built as a (3N, 6) matrix.
         y = pattern @ T[:3, :3].T + T[:3, 3]
-        J = np.concatenate([np.broadcast_to(np.eye(3), (len(y), 3, 3)), -se3.hat(y)], axis=2)  # ∂y/∂δ
-        r = (W @ (y - points)[:, :, None])[:, :, 0]
-        return r.ravel(), (W @ J).reshape(-1, 6)
+        info_e = np.einsum("kij,kj->ki", info, y - points)
+        y_hat = se3.hat(y)
+        info_y_hat = info @ y_hat
+        H = np.empty((6, 6))
+        H[:3, :3] = info_sum
+        H[:3, 3:] = -info_y_hat.sum(axis=0)
+        H[3:, :3] = H[:3, 3:].T
+        H[3:, 3:] = np.einsum("kji,kjl->il", y_hat, info_y_hat)  # Σ ŷᵀ Λ ŷ
+        g = np.concatenate([info_e.sum(axis=0), np.einsum("kij,kj->i", y_hat, info_e)])  # −ŷᵀ = ŷ
+        return float(np.sum((y - points) * info_e)), H, g
 
-    T, _r, J, it = _gauss_newton(rj, T0)
+    T, _c, H, it = _gauss_newton(normal_equations, T0)
     res = pattern @ T[:3, :3].T + T[:3, 3] - points
-    return PoseEstimate(T, np.linalg.inv(J.T @ J), float(np.sqrt(np.mean(np.sum(res**2, axis=1)))), it)
+    return PoseEstimate(T, np.linalg.inv(H), float(np.sqrt(np.mean(np.sum(res**2, axis=1)))), it)
 
 
 def refine_pose_reprojection(
@@ -92,14 +107,15 @@ def refine_pose_reprojection(
     obs = np.concatenate([left_ideal, right_ideal], axis=1)  # (N, 4)
     P1, P2 = camera.projection_matrices
 
-    def rj(T):
+    def normal_equations(T):
         X = pattern @ T[:3, :3].T + T[:3, 3]
         Xh = np.hstack([X, np.ones((len(X), 1))])
         a, b = Xh @ P1.T, Xh @ P2.T
         pred = np.concatenate([a[:, :2] / a[:, 2:], b[:, :2] / b[:, 2:]], axis=1)
         dX = np.concatenate([np.broadcast_to(np.eye(3), (len(X), 3, 3)), -se3.hat(X)], axis=2)
-        J = projection_jacobian(camera, X) @ dX  # (N, 4, 6)
-        return (pred - obs).ravel(), J.reshape(-1, 6)
+        J = (projection_jacobian(camera, X) @ dX).reshape(-1, 6)  # (4N, 6)
+        r = (pred - obs).ravel()
+        return float(r @ r), J.T @ J, J.T @ r
 
-    T, r, J, it = _gauss_newton(rj, T_initial)
-    return PoseEstimate(T, pixel_sigma**2 * np.linalg.inv(J.T @ J), float(np.sqrt(np.mean(r**2))), it)
+    T, c, H, it = _gauss_newton(normal_equations, T_initial)
+    return PoseEstimate(T, pixel_sigma**2 * np.linalg.inv(H), float(np.sqrt(c / obs.size)), it)
