@@ -21,6 +21,7 @@ tracking, ``roi`` restricts the search to a window around the last known board.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -218,23 +219,14 @@ def verify_grid(gray: np.ndarray, corners: Array, rows: int, cols: int, *, min_c
     Returns an empty string when every corner passes, else the reason.
     """
     g = corners.reshape(rows, cols, 2).astype(np.float32)
-    dx = np.gradient(g, axis=1)  # image step along the columns (pattern +x)
-    dy = np.gradient(g, axis=0)  # along the rows (pattern +y)
-
-    def sample(sx: float, sy: float) -> Array:
-        pts = (g + (sx * dx + sy * dy) / 3.0).reshape(-1, 1, 2)
-        return (
-            cv2.remap(gray, pts[..., 0], pts[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-            .reshape(rows, cols)
-            .astype(np.float64)
-        )
-
-    mm, pp, mp, pm = sample(-1, -1), sample(1, 1), sample(-1, 1), sample(1, -1)
-    lo, hi = float(np.minimum.reduce([mm, pp, mp, pm]).min()), float(np.maximum.reduce([mm, pp, mp, pm]).max())
+    dx, dy = _grid_step(g, 1), _grid_step(g, 0)  # image steps along the columns (pattern +x) and rows (+y)
+    # The four quadrant centres of every corner, sampled by one remap: (4, rows, cols).
+    pts = g + (_QUADRANTS[:, 0, None, None, None] * dx + _QUADRANTS[:, 1, None, None, None] * dy) / np.float32(3)
+    samples = cv2.remap(gray, pts.reshape(4 * rows, cols, 2), None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    mm, pp, mp, pm = samples.reshape(4, rows, cols).astype(np.float64)
+    lo, hi = float(samples.min()), float(samples.max())
     contrast = max(hi - lo, 1.0)
-    i, j = np.mgrid[0:rows, 0:cols]
-    expected = np.where((i + j) % 2 == 0, 1.0, -1.0)  # +1: the (−,−)/(+,+) diagonal is the dark one
-    polarity = ((mp + pm) - (mm + pp)) / 2 * expected
+    polarity = ((mp + pm) - (mm + pp)) / 2 * _expected_polarity(rows, cols)
     same_diagonals = (np.abs(mm - pp) < 0.5 * contrast) & (np.abs(mp - pm) < 0.5 * contrast)
     bad = ~((polarity > min_contrast * contrast) & same_diagonals)
     if hi - lo < 20:  # grey levels: no board-like contrast at all
@@ -243,6 +235,28 @@ def verify_grid(gray: np.ndarray, corners: Array, rows: int, cols: int, *, min_c
         k = int(np.flatnonzero(bad.ravel())[0])
         return f"{int(bad.sum())} corners do not sit on the board's saddles (first: corner {k})"
     return ""
+
+
+def _grid_step(g: Array, axis: int) -> Array:
+    """``np.gradient(g, axis=axis)`` (central differences, one-sided at the ends) for a (rows, cols,
+    2) grid, by slicing: ``np.gradient``'s generality costs ~30 µs a call, ten times the arithmetic."""
+    g = np.moveaxis(g, axis, 0)
+    out = np.empty_like(g)
+    out[1:-1] = (g[2:] - g[:-2]) / 2.0
+    out[0], out[-1] = g[1] - g[0], g[-1] - g[-2]
+    return np.moveaxis(out, 0, axis)
+
+
+_QUADRANTS = np.array([[-1, -1], [1, 1], [-1, 1], [1, -1]], np.float32)  # (sx, sy): mm, pp, mp, pm
+
+
+@lru_cache(maxsize=8)
+def _expected_polarity(rows: int, cols: int) -> Array:
+    """+1 where corner (i, j)'s (−,−)/(+,+) diagonal is the dark one (i + j even), else −1 (read-only)."""
+    i, j = np.mgrid[0:rows, 0:cols]
+    out = np.where((i + j) % 2 == 0, 1.0, -1.0)
+    out.setflags(write=False)
+    return out
 
 
 def board_roi(corners: Array, image_size: tuple[int, int], *, grow: float = 0.5) -> tuple[int, int, int, int]:
