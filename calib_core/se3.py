@@ -178,26 +178,41 @@ def twist_vee(X: ArrayLike) -> Array:
 
 
 def _exp_se3_single(xi: Array) -> Array:
-    """:func:`exp_se3` of one twist with scalar arithmetic: ~10× faster than the batched path for
-    the solvers' per-iteration updates, where numpy's per-call overhead dominates."""
-    wx, wy, wz = float(xi[3]), float(xi[4]), float(xi[5])
+    """:func:`exp_se3` of one twist with scalar arithmetic: ~20× faster than the batched path for
+    the solvers' per-iteration updates and single-pose kinematics, where numpy's per-call
+    overhead would dominate (one array is built, from Python floats)."""
+    vx, vy, vz, wx, wy, wz = (float(v) for v in xi)
     t2 = wx * wx + wy * wy + wz * wz
     theta = math.sqrt(t2)
     if theta < SERIES_BELOW:
         a = 1.0 - t2 / 6.0 * (1.0 - t2 / 20.0 * (1.0 - t2 / 42.0 * (1.0 - t2 / 72.0)))
         b = 0.5 * (1.0 - t2 / 12.0 * (1.0 - t2 / 30.0 * (1.0 - t2 / 56.0 * (1.0 - t2 / 90.0))))
-        c = float(_poly(np.array(t2), _C_SERIES))
+        c = 0.0
+        for k in _C_SERIES[::-1]:  # Horner in θ², as _poly
+            c = c * t2 + k
     else:
         a = math.sin(theta) / theta
         h = math.sin(theta / 2) / (theta / 2)
         b = 0.5 * h * h
         c = (theta - math.sin(theta)) / (t2 * theta)
-    W = np.array([[0.0, -wz, wy], [wz, 0.0, -wx], [-wy, wx, 0.0]])
-    W2 = W @ W
-    T = np.eye(4)
-    T[:3, :3] += a * W + b * W2
-    T[:3, 3] = xi[:3] + (b * W + c * W2) @ xi[:3]
-    return T
+    # R = I + a W + b W², V = I + b W + c W² with W = hat(w), W² = w wᵀ − |w|² I; p = V v.
+    xx, yy, zz, xy, xz, yz = wx * wx, wy * wy, wz * wz, wx * wy, wx * wz, wy * wz
+    d0, d1, d2 = -(yy + zz), -(xx + zz), -(xx + yy)  # diagonal of W²
+    bxy, bxz, byz = b * xy, b * xz, b * yz
+    awx, awy, awz = a * wx, a * wy, a * wz
+    cxy, cxz, cyz = c * xy, c * xz, c * yz
+    bwx, bwy, bwz = b * wx, b * wy, b * wz
+    px = (1.0 + c * d0) * vx + (cxy - bwz) * vy + (cxz + bwy) * vz
+    py = (cxy + bwz) * vx + (1.0 + c * d1) * vy + (cyz - bwx) * vz
+    pz = (cxz - bwy) * vx + (cyz + bwx) * vy + (1.0 + c * d2) * vz
+    return np.array(
+        [
+            [1.0 + b * d0, bxy - awz, bxz + awy, px],
+            [bxy + awz, 1.0 + b * d1, byz - awx, py],
+            [bxz - awy, byz + awx, 1.0 + b * d2, pz],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
+    )
 
 
 def exp_se3(xi: ArrayLike) -> Array:
