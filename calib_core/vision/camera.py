@@ -157,6 +157,11 @@ class StereoCamera:
         F = np.linalg.inv(self.M2).T @ E @ np.linalg.inv(self.M1)
         return F / np.linalg.norm(F)
 
+    @cached_property
+    def _rvec(self) -> Array:
+        """``R`` as a rotation vector (3, 1), for ``cv2.projectPoints`` (computed once)."""
+        return cv2.Rodrigues(self.R)[0]
+
     def to_right(self, points_camera: ArrayLike) -> Array:
         """Points (N, 3) from the camera (left) frame into the right camera's frame."""
         return np.asarray(points_camera, dtype=float) @ self.R.T + self.T
@@ -170,7 +175,7 @@ class StereoCamera:
         if distort:
             zero = np.zeros(3)
             left, _ = cv2.projectPoints(X, zero, zero, self.M1, self.D1)
-            right, _ = cv2.projectPoints(X, cv2.Rodrigues(self.R)[0], self.T, self.M2, self.D2)
+            right, _ = cv2.projectPoints(X, self._rvec, self.T, self.M2, self.D2)
             return left.reshape(-1, 2), right.reshape(-1, 2)
         P1, P2 = self.projection_matrices
         Xh = np.hstack([X, np.ones((len(X), 1))])
