@@ -42,14 +42,15 @@ def _gauss_newton(normal_equations, T: Array, max_iterations: int = 20) -> tuple
     it = 0
     for it in range(1, max_iterations + 1):
         delta = -np.linalg.solve(H, g)
+        # δᵀHδ is the decrease of c the step predicts: below 1e-12 (χ² units, or px²) T is the
+        # minimum to far below the noise, and the step is not worth another evaluation.
+        if delta @ H @ delta < 1e-12:
+            break
         T_new = se3.exp_se3(delta) @ T
         c_new, H_new, g_new = normal_equations(T_new)
         if c_new > c:  # at the minimum to rounding
             break
-        step = delta @ H @ delta
         T, c, H, g = T_new, c_new, H_new, g_new
-        if step < 1e-12:
-            break
     return T, c, H, it
 
 

@@ -58,15 +58,16 @@ def projection_jacobian(camera: StereoCamera, points: Array) -> Array:
 
 
 def correct_matches(
-    F: Array, left: Array, right: Array, *, tol_px: float = 1e-9, max_iterations: int = 20
+    F: Array, left: Array, right: Array, *, tol_px: float = 1e-6, max_iterations: int = 20
 ) -> tuple[Array, Array]:
     """The pixel pairs nearest to ``left``, ``right`` (N, 2) that satisfy ``x_rᵀ F x_l = 0`` exactly.
 
     The same minimiser of ``|Δ_l|² + |Δ_r|²`` as ``cv2.correctMatches`` (Hartley–Sturm), found by
     iterating the first-order (Sampson) correction about the corrected points (K. Kanatani,
     Y. Sugaya, H. Niitsuma, "Triangulation from two views revisited: Hartley–Sturm vs. optimal
-    correction", BMVC 2008): quadratic convergence, 2–3 iterations to 1e-9 px for sub-pixel
-    corrections; it agrees with ``correctMatches`` to ~1e-12 px. Hand-written rather than OpenCV's
+    correction", BMVC 2008). It converges quadratically: iterating stops at a step below
+    ``tol_px``, which leaves an error of ~``tol_px``² (2 iterations for corrections of a tenth of
+    a pixel, 3 for pixels); it agrees with ``correctMatches`` to ~1e-12 px. Hand-written rather than OpenCV's
     because ``correctMatches`` solves a degree-6 polynomial per point (≈ 1.3 ms for the board's 54
     corners, most of a tracked frame's triangulation); this is ≈ 0.05 ms an iteration. Returns
     ``(left_corrected, right_corrected)`` (N, 2), the same (undistorted) pixels as the input.
