@@ -98,15 +98,16 @@ def measure_detections(
     ur = camera.undistort_pixels(right, "right")
     F = camera.fundamental_matrix
     epi = sampson_distance(F, ul, ur)
-    if np.median(epi) > MAX_EPIPOLAR_PX:
+    median_epi = float(np.median(epi))
+    if median_epi > MAX_EPIPOLAR_PX:
         flipped = np.median(sampson_distance(F, ul, ur[::-1]))
         hint = " (they match in reverse order: one image was read rotated)" if flipped < MAX_EPIPOLAR_PX else ""
         raise MeasurementError(
-            f"left and right corners do not correspond (median epipolar distance {np.median(epi):.1f} px){hint}",
+            f"left and right corners do not correspond (median epipolar distance {median_epi:.1f} px){hint}",
             "mismatch",
         )
     # One corner refined onto the wrong spot would pass the median yet cost tens of mm in depth.
-    robust_sigma = max(1.4826 * float(np.median(epi)), 0.02)
+    robust_sigma = max(1.4826 * median_epi, 0.02)
     worst = int(np.argmax(epi))
     if epi[worst] > max(8.0 * robust_sigma, 1.0):
         raise MeasurementError(
@@ -125,7 +126,7 @@ def measure_detections(
             "(the same image twice, or left and right swapped?)",
             "mismatch",
         )
-    est = pose_from_points(pattern, tri.points, tri.covariance)
+    est = pose_from_points(pattern, tri.points, tri.covariance, information=tri.information)
     rms_px = float("nan")
     if refine:
         ref = refine_pose_reprojection(camera, pattern, est.T, tri.left_ideal, tri.right_ideal, pixel_sigma=sigma)

@@ -54,11 +54,15 @@ def _gauss_newton(normal_equations, T: Array, max_iterations: int = 20) -> tuple
     return T, c, H, it
 
 
-def pose_from_points(pattern: Array, points: Array, covariance: Array | None = None) -> PoseEstimate:
+def pose_from_points(
+    pattern: Array, points: Array, covariance: Array | None = None, *, information: Array | None = None
+) -> PoseEstimate:
     """``T_camera_pattern`` from pattern points (N, 3) and their measured positions (N, 3), mm.
 
     With ``covariance`` (N, 3, 3) the fit is weighted by each corner's inverse covariance and the
     returned covariance is the fit's (6, 6); without it, plain Umeyama and an isotropic estimate.
+    ``information`` (N, 3, 3), the inverse covariances, when the caller has them (a triangulation
+    does): it saves inverting ``covariance``.
     """
     T0 = umeyama(pattern, points)
     if covariance is None:
@@ -67,7 +71,7 @@ def pose_from_points(pattern: Array, points: Array, covariance: Array | None = N
         J = np.concatenate([np.broadcast_to(np.eye(3), (len(points), 3, 3)), -se3.hat(points - res)], axis=2)
         cov = sigma2 * np.linalg.inv(np.einsum("kia,kib->ab", J, J))
         return PoseEstimate(T0, cov, float(np.sqrt(np.mean(np.sum(res**2, axis=1)))), 0)
-    info = np.linalg.inv(covariance)  # Λ_k = Σ_k⁻¹ (N, 3, 3)
+    info = np.linalg.inv(covariance) if information is None else information  # Λ_k = Σ_k⁻¹ (N, 3, 3)
     info_sum = info.sum(axis=0)
 
     def normal_equations(T):

@@ -235,9 +235,8 @@ class Tracker:
         if pred is not None:
             attempts.append(("predicted", lambda: pred))
         if self._last is not None:
-            size = self.camera.image_size
-            rois = (board_roi(self._last[1], size), board_roi(self._last[2], size))
-            attempts.append(("window", lambda: self._both(frame, rois)))
+            size, (_, lp, rp) = self.camera.image_size, self._last  # the last board, whenever it runs
+            attempts.append(("window", lambda: self._both(frame, (board_roi(lp, size), board_roi(rp, size)))))
         attempts.append(("full", lambda: self._both(frame, (None, None))))
         status, reason = "not_found", "no chessboard of that size was found"
         for name, attempt in attempts:

@@ -28,6 +28,7 @@ class Triangulation:
     epipolar_px: Array  # (N,) distance moved to satisfy the epipolar constraint (Sampson), pixels
     left_ideal: Array  # (N, 2) undistorted left pixels
     right_ideal: Array  # (N, 2) undistorted right pixels
+    information: Array | None = None  # (N, 3, 3) mm⁻², the inverse of ``covariance``
 
 
 def sampson_distance(F: Array, left: Array, right: Array) -> Array:
@@ -123,5 +124,5 @@ def triangulate_ideal(
     Xh = cv2.triangulatePoints(P1, P2, cl.T, cr.T)
     X = (Xh[:3] / Xh[3]).T
     J = projection_jacobian(camera, X)
-    cov = pixel_sigma**2 * np.linalg.inv(np.swapaxes(J, 1, 2) @ J)
-    return Triangulation(X, cov, epi, ul, ur)
+    information = (np.swapaxes(J, 1, 2) @ J) / pixel_sigma**2
+    return Triangulation(X, np.linalg.inv(information), epi, ul, ur, information)
