@@ -158,6 +158,14 @@ class StereoCamera:
         return F / np.linalg.norm(F)
 
     @cached_property
+    def T_right_left(self) -> Array:
+        """``[[R, T], [0, 1]]`` (4, 4): left-camera coordinates into the right camera's (read-only)."""
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = self.R, self.T
+        T.setflags(write=False)
+        return T
+
+    @cached_property
     def _rvec(self) -> Array:
         """``R`` as a rotation vector (3, 1), for ``cv2.projectPoints`` (computed once)."""
         return cv2.Rodrigues(self.R)[0]

@@ -127,8 +127,9 @@ class BoardProfiles:
     :func:`board_texture` rasterises it), so a Gaussian low-pass — a separable kernel — of either
     is the product of the 1-D low-passed profiles. ``along_x`` (1, Nx, 3) and ``along_y``
     (1, Ny, 3) float32 hold ``(a, e, o)`` per bin of ``1 / (PROFILE_BINS_PER_TEXEL · texels/mm)``
-    mm, zero beyond the outline padded for the blur's tails; ``affine`` (2, 3) maps board mm
-    ``(x, y, 1)`` to ``(bin along x, bin along y)`` (OpenCV convention: 0 is a bin's centre).
+    mm, zero beyond the outline padded for the blur's tails; ``affine`` (3, 3, homogeneous) maps
+    board mm ``(x, y, 1)`` to ``(bin along x, bin along y, 1)`` (OpenCV convention: 0 is a bin's
+    centre).
     Then, premultiplied by coverage, the reflectance is ``ρα = α − (e_x e_y + o_x o_y)``.
     """
 
@@ -166,7 +167,8 @@ def _board_profiles(texture: BoardTexture, sigma_texels: float) -> BoardProfiles
         offsets.append(-lo * bins_per_mm - 0.5)
         half_extents.append(-lo)
     sx, sy = (PROFILE_BINS_PER_TEXEL * v for v in texture.texels_per_mm)
-    affine = np.array([[sx, 0.0, offsets[0]], [0.0, sy, offsets[1]]])
+    affine = np.array([[sx, 0.0, offsets[0]], [0.0, sy, offsets[1]], [0.0, 0.0, 1.0]])
+    affine.setflags(write=False)
     return BoardProfiles(tables[0], tables[1], affine, (half_extents[0], half_extents[1]))
 
 
@@ -225,14 +227,19 @@ _board_texture_cached = lru_cache(maxsize=8)(board_texture)
 _GRIDS: dict[tuple, tuple[np.ndarray, Array]] = {}
 
 
+_EYE4 = np.eye(4)
+_EYE4.setflags(write=False)
+_ZERO3 = np.zeros(3)
+_ZERO3.setflags(write=False)
+
+
 def _side_parameters(camera: StereoCamera, side: str) -> tuple[Array, Array, Array]:
-    """``(M, D, T_side_left)`` of one camera: intrinsics, distortion, and the left→side transform."""
+    """``(M, D, T_side_left)`` of one camera: intrinsics, distortion, and the left→side transform
+    (read-only arrays)."""
     if side == "left":
-        return camera.M1, camera.D1, np.eye(4)
+        return camera.M1, camera.D1, _EYE4
     if side == "right":
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = camera.R, camera.T
-        return camera.M2, camera.D2, T
+        return camera.M2, camera.D2, camera.T_right_left
     raise ValueError(f"side must be 'left' or 'right', got {side!r}")
 
 
@@ -408,17 +415,16 @@ def _prepare(camera: StereoCamera, side: str, T: Array, texture: BoardTexture):
     board's plane passes through the camera centre (seen edge-on: invisible). ``G`` (3, 3) maps a
     normalised ray to the profiles' bins (homogeneous); ``front``: the printed side is seen."""
     M, _, _ = _side_parameters(camera, side)
-    r1, r2, r3, t = T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3]
+    r3, t = T[:3, 2], T[:3, 3]
     # The plane z = 0 maps to the camera as X = [r1 r2 t] (x, y, 1); invert it for the rays.
-    B = np.column_stack([r1, r2, t])
+    B = T[:3, [0, 1, 3]]
     # det B = r3 · t: the signed distance (mm) from the board plane to the camera centre, > 0 when
     # the camera is on the platform's −z side, where it sees the printed face.
     distance = float(r3 @ t)
     if abs(distance) < 1e-6 * max(float(np.linalg.norm(t)), 1.0):
         return None
     profiles = texture.profiles(ANTIALIAS_SIGMA * _max_texel_stretch(M, T, texture))
-    A = np.vstack([profiles.affine, [0.0, 0.0, 1.0]])
-    G = A @ np.linalg.inv(B)  # normalised ray → profile bins (homogeneous)
+    G = profiles.affine @ np.linalg.inv(B)  # normalised ray → profile bins (homogeneous)
     return profiles, G, distance > 0.0
 
 
@@ -589,15 +595,15 @@ def _board_window(
     if pts[:, 2].min() <= 1.0:
         return None
     M, D, _ = _side_parameters(camera, side)
-    px, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), M, D)
+    px, _ = cv2.projectPoints(pts, _ZERO3, _ZERO3, M, D)
     px = px.reshape(-1, 2)
+    (u0, v0), (u1, v1) = px.min(0).tolist(), px.max(0).tolist()
     w, h = camera.image_size
-    x0, y0 = np.floor(px.min(0) - 3).astype(int)
-    x1, y1 = np.ceil(px.max(0) + 4).astype(int)
-    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+    x0, y0 = max(math.floor(u0 - 3), 0), max(math.floor(v0 - 3), 0)
+    x1, y1 = min(math.ceil(u1 + 4), w), min(math.ceil(v1 + 4), h)
     if x1 <= x0 or y1 <= y0:
         return (0, 0, 1, 1)  # off the image: one pixel (the background everywhere else)
-    return int(x0), int(y0), int(x1), int(y1)
+    return x0, y0, x1, y1
 
 
 _OUTLINES: dict[tuple[float, float], np.ndarray] = {}
