@@ -202,28 +202,35 @@ class Tracker:
         if self._last is None:
             return None
         _, lp, rp = self._last
-        motion = self._motion if self._motion is not None else (np.zeros_like(lp), np.zeros_like(rp))
+        motion = self._motion if self._motion is not None else (0.0, 0.0)
         out = []
         for img, prev, step in ((left_img, lp, motion[0]), (right_img, rp, motion[1])):
             guess = prev + step
             grid = prev.reshape(self.rows, self.cols, 2)
             spacing = float(np.median(np.linalg.norm(np.diff(grid, axis=1), axis=2)))
-            win = int(np.clip(0.4 * spacing, 2, 11))
+            win = min(max(int(0.4 * spacing), 2), 11)
             gray = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-            if not self.camera.in_image(guess, 3).all():
+            if not self._all_inside(guess):
                 return None
             crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 1e-3)
-            ref = cv2.cornerSubPix(gray, guess.astype(np.float32).reshape(-1, 1, 2).copy(), (win, win), (-1, -1), crit)
+            ref = cv2.cornerSubPix(gray, guess.astype(np.float32).reshape(-1, 1, 2), (win, win), (-1, -1), crit)
             ref = ref.reshape(-1, 2).astype(np.float64)
             # A corner that moved by a third of a square from where it was expected may have
             # jumped to a neighbour, and cornerSubPix "refines" happily on a frame without a
             # board: detect instead.
-            if np.max(np.linalg.norm(ref - guess, axis=1)) > spacing / 3 or not self.camera.in_image(ref, 3).all():
+            if np.max(np.linalg.norm(ref - guess, axis=1)) > spacing / 3 or not self._all_inside(ref):
                 return None
             if verify_grid(gray, ref, self.rows, self.cols):
                 return None
             out.append(ref)
         return out[0], out[1]
+
+    def _all_inside(self, pixels: Array, margin: float = 3.0) -> bool:
+        """``camera.in_image(pixels, margin).all()`` from the corners' bounding box (two numpy
+        calls instead of eight: this runs four times a tracked frame)."""
+        (x0, y0), (x1, y1) = pixels.min(axis=0).tolist(), pixels.max(axis=0).tolist()
+        w, h = self.camera.image_size
+        return x0 >= margin and y0 >= margin and x1 <= w - 1 - margin and y1 <= h - 1 - margin
 
     def _detect(self, img: np.ndarray, roi) -> BoardDetection:
         return detect_board(img, self.rows, self.cols, detector=self.detector, roi=roi, thorough=False)
