@@ -73,27 +73,29 @@ def correct_matches(
     corners, most of a tracked frame's triangulation); this is ≈ 0.05 ms an iteration. Returns
     ``(left_corrected, right_corrected)`` (N, 2), the same (undistorted) pixels as the input.
     """
-    left, right = np.asarray(left, dtype=float), np.asarray(right, dtype=float)
-    (a, b, c), (d, e, f), (g, h, i) = (float(v) for v in F[0]), (float(v) for v in F[1]), (float(v) for v in F[2])
-    xl, yl, xr, yr = left[:, 0], left[:, 1], right[:, 0], right[:, 1]
-    # Corrections Δ (corrected = input − Δ), per coordinate: 1-D arrays keep numpy's per-call
-    # overhead (which dominates at 54 points) to a few operations an iteration.
-    dxl = dyl = dxr = dyr = np.zeros(len(left))
+    # Both pixels of pair k as one column x_k = (x_l, y_l, x_r, y_r) (4, N). The constraint
+    # f(x) = x̂_rᵀ F x̂_l is the quadratic ½ xᵀKx + bᵀx + F₂₂, K = [[0, F₂ᵀ], [F₂, 0]] with
+    # F₂ = F[:2, :2] and b = (F[2, :2], F[:2, 2]); its gradient is Kx + b. One (4 × 4) product an
+    # iteration keeps numpy's per-call overhead (which dominates at 54 points) low.
+    x = np.vstack([np.asarray(left, dtype=float).T, np.asarray(right, dtype=float).T])
+    K = np.zeros((4, 4))
+    K[:2, 2:], K[2:, :2] = F[:2, :2].T, F[:2, :2]
+    bias = np.concatenate([F[2, :2], F[:2, 2]])[:, None]
+    d = np.zeros_like(x)  # the corrections: corrected = x − d
     for _ in range(max_iterations):
-        cxl, cyl, cxr, cyr = xl - dxl, yl - dyl, xr - dxr, yr - dyr
-        gxr, gyr = a * cxl + b * cyl + c, d * cxl + e * cyl + f  # ∂(x̂_rᵀ F x̂_l)/∂x̂_r: F x̂_l
-        gxl, gyl = a * cxr + d * cyr + g, b * cxr + e * cyr + h  # ∂/∂x̂_l: Fᵀ x̂_r
-        value = cxr * gxr + cyr * gyr + g * cxl + h * cyl + i  # x̂_rᵀ F x̂_l
-        # The constraint linearised about the corrected points, evaluated at the input points,
-        # is zero for the least-norm Δ along the gradient.
-        target = value + gxl * dxl + gyl * dyl + gxr * dxr + gyr * dyr
-        lam = target / np.maximum(gxl * gxl + gyl * gyl + gxr * gxr + gyr * gyr, 1e-300)
-        new = lam * gxl, lam * gyl, lam * gxr, lam * gyr
-        step = max(float(np.max(np.abs(n - o), initial=0.0)) for n, o in zip(new, (dxl, dyl, dxr, dyr), strict=True))
-        dxl, dyl, dxr, dyr = new
+        c = x - d
+        grad = K @ c + bias
+        value = 0.5 * np.sum(c * (grad + bias), axis=0) + F[2, 2]  # f at the corrected points
+        # The constraint linearised about the corrected points, evaluated at the input points, is
+        # zero for the least-norm d along the gradient.
+        target = value + np.sum(grad * d, axis=0)
+        new = grad * (target / np.maximum(np.sum(grad * grad, axis=0), 1e-300))
+        step = float(np.max(np.abs(new - d), initial=0.0))
+        d = new
         if step < tol_px:
             break
-    return np.column_stack([xl - dxl, yl - dyl]), np.column_stack([xr - dxr, yr - dyr])
+    corrected = (x - d).T
+    return corrected[:, :2].copy(), corrected[:, 2:].copy()
 
 
 def triangulate(camera: StereoCamera, left_px: Array, right_px: Array, *, pixel_sigma: float = 0.1) -> Triangulation:
