@@ -19,6 +19,14 @@ from .errors import ReachError
 from .se3 import Array
 
 
+def _cross(a: Array, b: Array) -> Array:
+    """``np.cross`` of (..., 3) arrays, spelled out: the same values in half the time for the
+    single poses of live tracking (np.cross's axis handling costs more than the arithmetic)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 @dataclass(frozen=True)
 class Triglide:
     """Geometry of the triglide; all vectors in the parallel base (rails) or platform frame, mm."""
@@ -61,7 +69,7 @@ class Triglide:
         c = self.sphere_centres(p)
         L = self.limb_lengths
         e1, e2 = c[..., 1, :] - c[..., 0, :], c[..., 2, :] - c[..., 0, :]
-        n = np.cross(e1, e2)
+        n = _cross(e1, e2)
         nn = np.sum(n * n, axis=-1)
         if np.any(nn < 1e-12):
             raise ReachError("the triglide's sphere centres are collinear: the geometry is degenerate")
@@ -70,7 +78,7 @@ class Triglide:
         r1 = 0.5 * (np.sum(e1 * e1, -1) + L[0] ** 2 - L[1] ** 2)
         r2 = 0.5 * (np.sum(e2 * e2, -1) + L[0] ** 2 - L[2] ** 2)
         # x = (r1 (e2 × n) + r2 (n × e1)) / |n|², the dual basis of (e1, e2) in their plane.
-        x = (r1[..., None] * np.cross(e2, n) + r2[..., None] * np.cross(n, e1)) / nn[..., None]
+        x = (r1[..., None] * _cross(e2, n) + r2[..., None] * _cross(n, e1)) / nn[..., None]
         h2 = L[0] ** 2 - np.sum(x * x, axis=-1)
         if np.any(h2 < 0):
             bad = np.atleast_1d(np.asarray(p))
