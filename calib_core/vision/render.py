@@ -503,7 +503,7 @@ class LiveRenderer:
         self.bg = default_background(w, h)
         self.static = {side: self._finish(self.bg.copy(), fresh=True) for side in ("left", "right")}
         # Per side: (the pose's bytes, its blurred window without noise, where it goes), see _window.
-        self._last: dict[str, tuple[bytes, np.ndarray | None, tuple[int, int, int, int] | None]] = {}
+        self._last: dict[str, tuple[bytes, np.ndarray | None, tuple[int, ...] | None]] = {}
 
     def _finish(self, image: np.ndarray, *, fresh: bool = False) -> np.ndarray:
         """:func:`_finish` with fresh noise (the static background, once) or from the bank."""
@@ -514,10 +514,12 @@ class LiveRenderer:
             return None
         return self.rng.standard_normal(shape, dtype=np.float32) if fresh else self.noise.draw(self.rng, shape)
 
-    def _window(self, T: Array, side: str) -> tuple[np.ndarray | None, tuple[int, int, int, int] | None]:
-        """``(blurred, box)``: the board's window of one view, blurred, before noise (float32), and
-        where it goes in the image, ``(x0, y0, x1, y1)``; ``box`` None: ``blurred`` is the whole
-        image; ``blurred`` None: the board is invisible (the static background)."""
+    def _window(self, T: Array, side: str) -> tuple[np.ndarray | None, tuple[int, ...] | None]:
+        """``(blurred, box)``: the board's padded window of one view, blurred, before noise
+        (float32), and ``box = (x0, y0, x1, y1, X0, Y0)``: its inside ``[x0, x1) × [y0, y1)``
+        goes into the image, and its own origin is the image pixel ``(X0, Y0)``. ``box`` None:
+        ``blurred`` is the whole image; ``blurred`` None: the board is invisible (the static
+        background)."""
         prepared = _prepare(self.camera, side, T, self.texture)
         if prepared is None:
             return None, None
@@ -532,7 +534,7 @@ class LiveRenderer:
         # Keep the padded patch's inside only where the blur saw real neighbours (image borders are real).
         ix0, iy0 = (x0 if X0 > 0 else 0), (y0 if Y0 > 0 else 0)
         ix1, iy1 = (x1 if X1 < w else w), (y1 if Y1 < h else h)
-        return blurred[iy0 - Y0 : iy1 - Y0, ix0 - X0 : ix1 - X0], (ix0, iy0, ix1, iy1)
+        return blurred, (ix0, iy0, ix1, iy1, X0, Y0)
 
     def render(self, T_camera_platform: Array, side: str) -> np.ndarray:
         """One view (height, width) uint8 of the board at ``T_camera_platform`` (4, 4), left camera frame."""
@@ -547,12 +549,14 @@ class LiveRenderer:
             self._last[side] = (key, blurred, box)
         if blurred is None:
             return self.static[side].copy()
-        noisy = _add_noise(blurred, self.noise_sigma, self._noise(blurred.shape))
+        # Noise for the whole padded window, as the blur's; only its inside is used.
+        noise = self._noise(blurred.shape)
         if box is None:
-            return noisy
-        x0, y0, x1, y1 = box
+            return _add_noise(blurred, self.noise_sigma, noise)
+        x0, y0, x1, y1, X0, Y0 = box
+        inside = (slice(y0 - Y0, y1 - Y0), slice(x0 - X0, x1 - X0))
         out = self.static[side].copy()
-        out[y0:y1, x0:x1] = noisy
+        out[y0:y1, x0:x1] = _add_noise(blurred[inside], self.noise_sigma, None if noise is None else noise[inside])
         return out
 
     def render_pair(self, T_camera_platform: Array) -> tuple[np.ndarray, np.ndarray]:
