@@ -94,6 +94,7 @@ TARGET_MS = 8.0  # the goal: median visible + render + track per frame
 SIZES = {"full": {"targets": 12, "rounds": 2}, "quick": {"targets": 3, "rounds": 1}}
 REUSE = "new, worker reuses T"  # the proposed worker change (see with_reuse)
 PARTS = ("visible", "render", "track", "total")
+SAME_IMAGES_FRAMES = 300  # frames of the trajectory on which both trackers see the same images
 
 
 # ------------------------------------------------------------------------------ trajectory
@@ -212,9 +213,61 @@ class WorkerLoop:
         }
         if tp.valid:
             T_est = np.asarray(tp.T_camera_platform)
+            rec["T_est"] = T_est.tolist()  # for the frame-by-frame comparison with the baseline
             rec["trans_mm"] = float(np.linalg.norm(T_est[:3, 3] - T[:3, 3]))
             rec["rot_rad"] = float(self.se3.rotation_angle(T_est[:3, :3] @ T[:3, :3].T))
         return rec
+
+
+def same_images_check(traj: dict, packages: dict[str, str], n_frames: int) -> dict:
+    """Both trackers on the same frames (rendered by the first package's LiveRenderer): the
+    largest difference of their poses (mm, rad), which isolates the tracker's numerics from the
+    renderer's."""
+    import cv2
+
+    cv2.setNumThreads(1)
+    names = list(packages)
+    loops = {name: WorkerLoop(pkg) for name, pkg in packages.items()}
+    render = loops[names[0]]
+    q_all = np.concatenate([traj["q_serial"], traj["q_parallel"]], axis=1)[:n_frames]
+    trans, rot, valid_differs = [], [], 0
+    for q in q_all:
+        T = render.robot.forward(q[: render.n_serial], q[render.n_serial :], render.T_a, render.T_b)
+        if not render.visible(render.robot, T[None], render.view)[0]:
+            continue
+        left, right = render.renderer.render_pair(T)
+        poses = [loops[n].tracker.process(loops[n].StereoFrame(left, right, 0.0)) for n in names]
+        if poses[0].valid != poses[1].valid:
+            valid_differs += 1
+        elif poses[0].valid:
+            Ta, Tb = (np.asarray(p.T_camera_platform) for p in poses)
+            trans.append(float(np.linalg.norm(Ta[:3, 3] - Tb[:3, 3])))
+            rot.append(float(render.se3.rotation_angle(Ta[:3, :3] @ Tb[:3, :3].T)))
+    return {
+        "frames": len(trans),
+        "valid_differs": valid_differs,
+        "trans_max_mm": max(trans, default=float("nan")),
+        "rot_max_rad": max(rot, default=float("nan")),
+    }
+
+
+def pose_differences(runs: list[list[dict]], base: list[list[dict]]) -> dict:
+    """Frame by frame, how far this variant's valid poses are from the baseline's (mm, rad)."""
+    trans, rot = [], []
+    for r, b in zip(runs[0], base[0], strict=True):
+        if "T_est" in r and "T_est" in b:
+            Ta, Tb = np.asarray(r["T_est"]), np.asarray(b["T_est"])
+            trans.append(float(np.linalg.norm(Ta[:3, 3] - Tb[:3, 3])))
+            R = Ta[:3, :3] @ Tb[:3, :3].T  # the angle from sin and cos: arccos alone loses ~1e-8 rad near 0
+            sin = 0.5 * np.linalg.norm([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+            rot.append(float(np.arctan2(sin, (np.trace(R) - 1) / 2)))
+    t, w = np.asarray(trans), np.asarray(rot)
+    return {
+        "trans_median_mm": float(np.median(t)) if t.size else float("nan"),
+        "trans_max_mm": float(t.max()) if t.size else float("nan"),
+        "rot_median_rad": float(np.median(w)) if w.size else float("nan"),
+        "rot_max_rad": float(w.max()) if w.size else float("nan"),
+    }
 
 
 def run_rounds(traj: dict, packages: dict[str, str], rounds: int) -> dict[str, list[list[dict]]]:
@@ -317,6 +370,7 @@ def summarize(runs: list[list[dict]], moving: np.ndarray, base: list[list[dict]]
         "cpu": times(lambda m: True, "_cpu"),
         "cpu_moving": times(lambda m: m, "_cpu"),
         "cpu_still": times(lambda m: not m, "_cpu"),
+        "pose_difference_to_baseline": pose_differences(runs, base),
         "paired_speedup_cpu": paired_speedup(runs, base, "_cpu"),
         "paired_speedup_wall": paired_speedup(runs, base, ""),
         "paths": paths,
@@ -351,6 +405,7 @@ def report(res: dict) -> str:
     sums = res["variants"]
     base = sums["baseline"]
     t = res["trajectory"]
+    same = res["same_images"]
 
     def part_rows(key: str) -> list[list[str]]:
         rows = []
@@ -384,6 +439,10 @@ def report(res: dict) -> str:
             fmt(s["accuracy"]["trans_max_mm"], 4),
             f"{s['accuracy']['rot_rms_rad']:.2e}",
             f"{s['accuracy']['rot_max_rad']:.2e}",
+            f"{fmt(s['pose_difference_to_baseline']['trans_median_mm'], 4)} / "
+            f"{fmt(s['pose_difference_to_baseline']['trans_max_mm'], 4)}",
+            f"{s['pose_difference_to_baseline']['rot_median_rad']:.1e} / "
+            f"{s['pose_difference_to_baseline']['rot_max_rad']:.1e}",
             ", ".join(f"{k} {v}" for k, v in sorted(s["paths"].items(), key=lambda kv: -kv[1])),
         ]
         for name, s in sums.items()
@@ -442,7 +501,9 @@ def report(res: dict) -> str:
             + ", ".join(f"{n} {'yes' if s['rounds_agree'] else 'NO'}" for n, s in sums.items())
             + ")",
             "",
-            f"Error of each valid pose against the true pose; wrong = farther than {WRONG_MM:.0f} mm.",
+            f"Error of each valid pose against the true pose; wrong = farther than {WRONG_MM:.0f} mm. "
+            "Δ baseline: how far each valid pose is from the baseline's pose of the same frame "
+            "(median / max); the two renderers' frames differ by at most a grey level or so.",
             "",
             md_table(
                 [
@@ -454,10 +515,16 @@ def report(res: dict) -> str:
                     "trans max mm",
                     "rot RMS rad",
                     "rot max rad",
+                    "Δ baseline mm",
+                    "Δ baseline rad",
                     "paths",
                 ],
                 acc,
             ),
+            "",
+            f"Both trackers on the same frames (the baseline renderer's, first {same['frames']} tracked frames): "
+            f"poses differ by at most {fmt(same['trans_max_mm'], 6)} mm and {same['rot_max_rad']:.1e} rad; "
+            f"validity differs in {same['valid_differs']} frames.",
             "",
         ]
     )
@@ -498,7 +565,9 @@ def main(argv: list[str] | None = None) -> int:
 
         if Path(calib_core.__file__).resolve().parent != (ROOT / "calib_core").resolve():
             raise RuntimeError(f"calib_core is imported from {calib_core.__file__}, not from this tree")
-        runs = run_rounds(traj, {"baseline": "calib_core_baseline", "new": "calib_core"}, rounds)
+        packages = {"baseline": "calib_core_baseline", "new": "calib_core"}
+        runs = run_rounds(traj, packages, rounds)
+        same_images = same_images_check(traj, packages, SAME_IMAGES_FRAMES)
     runs[REUSE] = [with_reuse(run) for run in runs["new"]]
     import cv2
 
@@ -525,6 +594,7 @@ def main(argv: list[str] | None = None) -> int:
             "rate_hz": RATE_HZ,
         },
         "variants": sums,
+        "same_images": same_images,
     }
     md = report(res)
     print(md)
