@@ -240,11 +240,14 @@ def verify_grid(gray: np.ndarray, corners: Array, rows: int, cols: int, *, min_c
 def _grid_step(g: Array, axis: int) -> Array:
     """``np.gradient(g, axis=axis)`` (central differences, one-sided at the ends) for a (rows, cols,
     2) grid, by slicing: ``np.gradient``'s generality costs ~30 µs a call, ten times the arithmetic."""
-    g = np.moveaxis(g, axis, 0)
     out = np.empty_like(g)
-    out[1:-1] = (g[2:] - g[:-2]) / 2.0
-    out[0], out[-1] = g[1] - g[0], g[-1] - g[-2]
-    return np.moveaxis(out, 0, axis)
+    if axis == 0:
+        out[1:-1] = (g[2:] - g[:-2]) / 2.0
+        out[0], out[-1] = g[1] - g[0], g[-1] - g[-2]
+    else:
+        out[:, 1:-1] = (g[:, 2:] - g[:, :-2]) / 2.0
+        out[:, 0], out[:, -1] = g[:, 1] - g[:, 0], g[:, -1] - g[:, -2]
+    return out
 
 
 _QUADRANTS = np.array([[-1, -1], [1, 1], [-1, 1], [1, -1]], np.float32)  # (sx, sy): mm, pp, mp, pm

@@ -135,11 +135,8 @@ def measure_detections(
     # detected corners means a wrong stereo calibration or images of different moments.
     board = pattern @ est.T[:3, :3].T + est.T[:3, 3]
     pl, pr = camera.project(board, distort=False)
-    fit_rms = float(
-        np.sqrt(
-            np.mean(np.concatenate([np.sum((pl - tri.left_ideal) ** 2, 1), np.sum((pr - tri.right_ideal) ** 2, 1)]) / 2)
-        )
-    )
+    # RMS over both images of the per-corner distance / √2 (per coordinate).
+    fit_rms = float(np.sqrt((np.sum((pl - tri.left_ideal) ** 2) + np.sum((pr - tri.right_ideal) ** 2)) / (4 * len(pl))))
     if fit_rms > max(MAX_REPROJECTION_SIGMAS * sigma, 1.0):
         raise MeasurementError(
             f"the board's shape does not explain the two images (reprojection RMS {fit_rms:.1f} px, "

@@ -207,7 +207,8 @@ class Tracker:
         for img, prev, step in ((left_img, lp, motion[0]), (right_img, rp, motion[1])):
             guess = prev + step
             grid = prev.reshape(self.rows, self.cols, 2)
-            spacing = float(np.median(np.linalg.norm(np.diff(grid, axis=1), axis=2)))
+            step_x = grid[:, 1:] - grid[:, :-1]
+            spacing = _median(np.hypot(step_x[..., 0], step_x[..., 1]).ravel())
             win = min(max(int(0.4 * spacing), 2), 11)
             gray = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
             if not self._all_inside(guess):
@@ -218,7 +219,8 @@ class Tracker:
             # A corner that moved by a third of a square from where it was expected may have
             # jumped to a neighbour, and cornerSubPix "refines" happily on a frame without a
             # board: detect instead.
-            if np.max(np.linalg.norm(ref - guess, axis=1)) > spacing / 3 or not self._all_inside(ref):
+            moved = ref - guess
+            if float(np.max(np.hypot(moved[:, 0], moved[:, 1]))) > spacing / 3 or not self._all_inside(ref):
                 return None
             if verify_grid(gray, ref, self.rows, self.cols):
                 return None
@@ -273,6 +275,13 @@ class Tracker:
         if not dr.ok:
             return dr
         return dl.corners, dr.corners
+
+
+def _median(values: Array) -> float:
+    """``np.median`` of a 1-D array, from one sort (np.median's generality costs ~5× that at 48 values)."""
+    s = np.sort(values)
+    n = len(s)
+    return float(s[n // 2]) if n % 2 else float((s[n // 2 - 1] + s[n // 2]) / 2)
 
 
 def track(source: FrameSource, tracker: Tracker, *, max_frames: int | None = None) -> Iterator[TrackedPose]:
