@@ -152,7 +152,10 @@ def make_transform(R: ArrayLike, t: ArrayLike) -> Array:
 def translation(t: ArrayLike) -> Array:
     """Pure translation ``(..., 3) -> (..., 4, 4)``."""
     t = np.asarray(t, dtype=float)
-    return make_transform(np.broadcast_to(np.eye(3), t.shape[:-1] + (3, 3)), t)
+    T = np.zeros(t.shape[:-1] + (4, 4))
+    T[..., 0, 0] = T[..., 1, 1] = T[..., 2, 2] = T[..., 3, 3] = 1.0
+    T[..., :3, 3] = t
+    return T
 
 
 def inverse(T: ArrayLike) -> Array:
