@@ -11,8 +11,11 @@ grey 40 when it fails) and ``cv2.setNumThreads(1)``. Per frame it times
 - *render*: ``LiveRenderer.render_pair(T)`` (or the blank pair),
 - *track*: ``Tracker.process(StereoFrame(left, right, t))``,
 
-and scores each valid pose against the true ``T`` (translation of the platform origin, mm;
-rotation angle, rad).
+in wall time (what the worker sees) and in this thread's CPU time (``time.thread_time``: the
+loop's own cost, without the time the shared machine gave other processes), and scores each
+valid pose against the true ``T`` (translation of the platform origin, mm; rotation angle, rad),
+against the baseline's pose of the same frame, and — both trackers on the same frames — the
+tracker's numerics alone.
 
 Trajectory (built once, the same joints for every variant): the simulator's robot
 (``app.hardware.SimulatedRobot``: home from ``sample_poses`` with ``TRACKABLE_VIEW``, straight
@@ -35,7 +38,7 @@ Run (from the repository root, with the project's venv):
 
     .venv/bin/python benchmarks/bench_simulator.py [--quick] [--output DIR] [--baseline REV]
 
-The full run (≈ 5 min) writes ``benchmarks/results/simulator.md`` and ``simulator.json``;
+The full run (≈ 3 min) writes ``benchmarks/results/simulator.md`` and ``simulator.json``;
 ``--quick`` (≈ 1 min) writes nothing unless ``--output`` is given. One core: the script re-executes
 itself under ``taskset -c 0`` (``--core N``; ``--no-pin`` turns it off) with one BLAS/OpenMP thread.
 """

@@ -480,7 +480,7 @@ def _composite(camera: StereoCamera, side: str, prepared, bg: np.ndarray, levels
 
 
 class LiveRenderer:
-    """Rendering for the live simulator (the service's simulated camera, ~1–2 ms an image).
+    """Rendering for the live simulator (the service's simulated camera and the tracking worker).
 
     The background outside the board is rendered once per camera — blurred, with noise drawn
     once — and only a window around the board is rendered per frame (blur and fresh noise from a
@@ -488,7 +488,9 @@ class LiveRenderer:
     it the noise is frozen, which no detector or tracker looks at. While the board stands still
     (the same ``T_camera_platform``, bit for bit) the blurred window is reused and only the noise
     is drawn afresh: the pixels are those a new render would give. Statistics over many frames
-    (tests, benchmarks) use :func:`render_pair`.
+    (tests, benchmarks) use :func:`render_pair`. Cost (``benchmarks/results/simulator.md``):
+    ~2 ms a view while the board moves, mostly the window's profile lookups, ~0.3 ms standing
+    still.
     """
 
     def __init__(self, camera: StereoCamera, rows: int, cols: int, square_mm: float, *, seed: int = 0, **options):
