@@ -33,11 +33,10 @@ class Triangulation:
 
 def sampson_distance(F: Array, left: Array, right: Array) -> Array:
     """First-order geometric distance (px) of pixel pairs (N, 2) from satisfying ``x_rᵀ F x_l = 0``."""
-    xl = np.hstack([left, np.ones((len(left), 1))])
-    xr = np.hstack([right, np.ones((len(right), 1))])
-    Fx = xl @ F.T  # F x_l
-    Ftx = xr @ F  # Fᵀ x_r
-    num = np.sum(xr * Fx, axis=1)
+    left, right = np.asarray(left, dtype=float), np.asarray(right, dtype=float)
+    Fx = left @ F[:, :2].T + F[:, 2]  # F x_l, x_l = (u, v, 1)
+    Ftx = right @ F[:2] + F[2]  # Fᵀ x_r
+    num = np.sum(right * Fx[:, :2], axis=1) + Fx[:, 2]
     den = Fx[:, 0] ** 2 + Fx[:, 1] ** 2 + Ftx[:, 0] ** 2 + Ftx[:, 1] ** 2
     return np.abs(num) / np.sqrt(np.maximum(den, 1e-300))
 
