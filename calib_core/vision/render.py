@@ -488,9 +488,9 @@ class LiveRenderer:
     it the noise is frozen, which no detector or tracker looks at. While the board stands still
     (the same ``T_camera_platform``, bit for bit) the blurred window is reused and only the noise
     is drawn afresh: the pixels are those a new render would give. Statistics over many frames
-    (tests, benchmarks) use :func:`render_pair`. Cost (``benchmarks/results/simulator.md``):
-    ~2 ms a view while the board moves, mostly the window's profile lookups, ~0.3 ms standing
-    still.
+    (tests, benchmarks) use :func:`render_pair`. Cost on one core (``benchmarks/results/
+    simulator.md``): ~2.5 ms a view while the board moves, two thirds of it the window's profile
+    lookups, ~0.4 ms standing still.
     """
 
     def __init__(self, camera: StereoCamera, rows: int, cols: int, square_mm: float, *, seed: int = 0, **options):
