@@ -20,7 +20,7 @@ from ..se3 import Array
 from .camera import StereoCamera
 from .detect import BoardDetection, check_board, detect_board
 from .pose import pose_from_points, refine_pose_reprojection
-from .triangulate import sampson_distance, triangulate
+from .triangulate import sampson_distance, triangulate_ideal
 
 MAX_EPIPOLAR_PX = 2.0  # median Sampson distance above which left and right do not show the same corners
 MAX_REPROJECTION_SIGMAS = 6.0  # the fitted board must reproject within this many σ (RMS, both images)
@@ -98,15 +98,16 @@ def measure_detections(
     ur = camera.undistort_pixels(right, "right")
     F = camera.fundamental_matrix
     epi = sampson_distance(F, ul, ur)
-    if np.median(epi) > MAX_EPIPOLAR_PX:
+    median_epi = float(np.median(epi))
+    if median_epi > MAX_EPIPOLAR_PX:
         flipped = np.median(sampson_distance(F, ul, ur[::-1]))
         hint = " (they match in reverse order: one image was read rotated)" if flipped < MAX_EPIPOLAR_PX else ""
         raise MeasurementError(
-            f"left and right corners do not correspond (median epipolar distance {np.median(epi):.1f} px){hint}",
+            f"left and right corners do not correspond (median epipolar distance {median_epi:.1f} px){hint}",
             "mismatch",
         )
     # One corner refined onto the wrong spot would pass the median yet cost tens of mm in depth.
-    robust_sigma = max(1.4826 * float(np.median(epi)), 0.02)
+    robust_sigma = max(1.4826 * median_epi, 0.02)
     worst = int(np.argmax(epi))
     if epi[worst] > max(8.0 * robust_sigma, 1.0):
         raise MeasurementError(
@@ -115,7 +116,7 @@ def measure_detections(
             "mismatch",
         )
     sigma = float(pixel_sigma) if pixel_sigma is not None else max(float(np.sqrt(np.mean(epi**2))), 0.02)
-    tri = triangulate(camera, left, right, pixel_sigma=sigma)
+    tri = triangulate_ideal(camera, ul, ur, pixel_sigma=sigma, epipolar_px=epi)  # undistorted once, above
     # The epipolar constraint cannot tell one image given twice (zero disparity) or a swapped
     # pair from a real one: their rays meet at infinity or behind the cameras.
     depth_left, depth_right = tri.points[:, 2], camera.to_right(tri.points)[:, 2]
@@ -125,7 +126,7 @@ def measure_detections(
             "(the same image twice, or left and right swapped?)",
             "mismatch",
         )
-    est = pose_from_points(pattern, tri.points, tri.covariance)
+    est = pose_from_points(pattern, tri.points, tri.covariance, information=tri.information)
     rms_px = float("nan")
     if refine:
         ref = refine_pose_reprojection(camera, pattern, est.T, tri.left_ideal, tri.right_ideal, pixel_sigma=sigma)
@@ -134,11 +135,8 @@ def measure_detections(
     # detected corners means a wrong stereo calibration or images of different moments.
     board = pattern @ est.T[:3, :3].T + est.T[:3, 3]
     pl, pr = camera.project(board, distort=False)
-    fit_rms = float(
-        np.sqrt(
-            np.mean(np.concatenate([np.sum((pl - tri.left_ideal) ** 2, 1), np.sum((pr - tri.right_ideal) ** 2, 1)]) / 2)
-        )
-    )
+    # RMS over both images of the per-corner distance / √2 (per coordinate).
+    fit_rms = float(np.sqrt((np.sum((pl - tri.left_ideal) ** 2) + np.sum((pr - tri.right_ideal) ** 2)) / (4 * len(pl))))
     if fit_rms > max(MAX_REPROJECTION_SIGMAS * sigma, 1.0):
         raise MeasurementError(
             f"the board's shape does not explain the two images (reprojection RMS {fit_rms:.1f} px, "

@@ -12,14 +12,16 @@ Method (inverse mapping, so every output pixel is computed exactly once):
    ``cv2.undistortPoints`` over the full pixel grid, cached per camera side (~0.3 s once);
 2. the ray meets the board plane where ``[x, y, 1] ∝ [r1 r2 t]⁻¹ (x_n, y_n, 1)`` (the inverse of the
    plane-to-image homography without ``K``, which ``undistortPoints`` has already removed); composed
-   with the board-mm → texture-px affine map it is one 3×3 homography, applied by
+   with the board-mm → profile-bin affine map it is one 3×3 homography, applied by
    ``cv2.perspectiveTransform``;
-3. one ``cv2.remap`` (bilinear) samples a pre-filtered texture; the texture is 3–8× finer than
-   the image, so it is first low-passed with a Gaussian of ``ANTIALIAS_SIGMA`` image pixels
-   (measured in texels at the board's most compressed point), which removes the aliasing of
-   point sampling without moving any edge (a symmetric kernel keeps every saddle point in place);
+3. the board is point-sampled there after a low-pass with a Gaussian of ``ANTIALIAS_SIGMA`` image
+   pixels (measured in texels at the board's most compressed point), which removes the aliasing
+   of point sampling without moving any edge (a symmetric kernel keeps every saddle point in
+   place). The board and the kernel are separable, so the low-passed board is a product of 1-D
+   low-passed profiles (:class:`BoardProfiles`, a quarter texel per bin), looked up by two
+   ``cv2.remap`` calls on 1-row images;
 4. blend with the background by coverage (anti-aliased board outline), optical blur, additive
-   Gaussian noise, clip, ``uint8``.
+   Gaussian noise, rounding to ``uint8``.
 
 Exactness: the corners found by ``cv2.findChessboardCornersSB`` in these images agree with
 ``StereoCamera.project`` of the true corners to ≈ 0.05 px RMS (0.2 px max, the detector's own
@@ -44,20 +46,22 @@ from .camera import StereoCamera
 
 ANTIALIAS_SIGMA = 0.4
 """Pre-filter σ, in output pixels (0.29 px would be a one-pixel box). Measured on the 8 test poses
-(noise 0, optical blur 0.3 px; corner error vs ``StereoCamera.project``, RMS / max px):
+(noise 0, optical blur 0.3 px; corner error vs ``StereoCamera.project``, RMS / max px; the
+board's 1-D profiles, and in brackets where it differed by more than 0.005 px the bilinearly
+sampled 2-D texture this renderer used before):
 
 =====  ============================  ===================================
 σ      ``findChessboardCornersSB``   SB + ``cornerSubPix`` (11×11 window)
 =====  ============================  ===================================
-0      0.15 / 0.52 (aliased edges)   0.19 / 0.52
-0.2    0.08 / 0.27                   0.09 / 0.27
-0.4    0.05 / 0.20                   0.045 / 0.11
-0.5    0.05 / 0.27                   0.035 / 0.07
+0      0.18 / 0.68 (aliased edges)   0.23 / 0.63
+0.2    0.08 / 0.31 (0.27)            0.10 / 0.27
+0.4    0.05 / 0.20                   0.045 / 0.12 (0.11)
+0.5    0.05 / 0.21 (0.27)            0.035 / 0.07
 =====  ============================  ===================================
 
 Above 0.4 the aliasing is gone (cornerSubPix keeps improving), but the SB detector, which prefers
 sharp edges, starts to lose accuracy at the outer corners (max 0.38 px at σ 0.5 with the default
-0.6 px optical blur): 0.4 is the compromise."""
+0.6 px optical blur, with the 2-D texture): 0.4 is the compromise."""
 
 DEFAULT_LEVELS = (30.0, 220.0)
 """Grey levels of a black and a white square (printed paper under even light, not 0 and 255)."""
@@ -65,7 +69,7 @@ DEFAULT_LEVELS = (30.0, 220.0)
 BACK_GREY = 128.0
 """Grey level of the back of the board (plain card: no pattern to detect)."""
 
-_MAX_CACHED_BLURS = 8  # per texture; each is a few MB
+_MAX_CACHED_PROFILES = 64  # per texture; each is ≈ 50 kB
 _CACHE_LOCK = threading.Lock()  # the caches are shared, e.g. by a tracking thread and the main one
 
 
@@ -87,39 +91,85 @@ class BoardTexture:
     cols: int
     square_mm: float
     size_mm: tuple[float, float]
-    _blurred: dict = field(default_factory=dict, repr=False, compare=False)
+    _profiles: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def texels_per_mm(self) -> tuple[float, float]:
         """Texture scale along x and y (texels per mm; equal up to the rounding of the size)."""
         return float(self.affine[0, 0]), float(self.affine[1, 1])
 
-    def prefiltered(self, sigma_texels: float) -> tuple[np.ndarray, Array]:
-        """``(coverage, affine)``: the texture low-passed by a Gaussian of ``sigma_texels``.
+    def profiles(self, sigma_texels: float) -> BoardProfiles:
+        """The board low-passed by a Gaussian of ``sigma_texels``, as 1-D profiles (see :class:`BoardProfiles`).
 
-        ``coverage`` (H', W', 2) float32 holds (reflectance · α, α) with α = 1 on the board and 0
-        on a zero padding wide enough for the blur's tails (premultiplied, so the board's outline
-        blends with the background correctly); ``affine`` (2, 3) maps board mm to its pixels.
-        σ is rounded to 0.1 texel (a few per cent of the usual 2–5 texels) so poses share blurs.
+        σ is rounded to 0.1 texel (a few per cent of the usual 2–5 texels) so poses share
+        profiles; a few dozen are cached (≈ 50 kB each, ≈ 1 ms to compute).
         """
         sigma = round(max(float(sigma_texels), 0.0), 1)
-        hit = self._blurred.get(sigma)
-        if hit is not None:
-            return hit
-        pad = math.ceil(3.0 * sigma) + 1
-        h, w = self.image.shape
-        cov = np.zeros((h + 2 * pad, w + 2 * pad, 2), np.float32)
-        cov[pad : pad + h, pad : pad + w, 0] = self.image / np.float32(255.0)
-        cov[pad : pad + h, pad : pad + w, 1] = 1.0
-        if sigma >= 0.3:  # below that bilinear interpolation is already smooth enough
-            cov = cv2.GaussianBlur(cov, (0, 0), sigma, borderType=cv2.BORDER_CONSTANT)
-        affine = self.affine.copy()
-        affine[:, 2] += pad
         with _CACHE_LOCK:
-            if len(self._blurred) >= _MAX_CACHED_BLURS:
-                self._blurred.pop(next(iter(self._blurred)), None)
-            self._blurred[sigma] = (cov, affine)
-        return cov, affine
+            hit = self._profiles.pop(sigma, None)
+            if hit is not None:
+                self._profiles[sigma] = hit  # least recently used first
+                return hit
+        hit = _board_profiles(self, sigma)
+        with _CACHE_LOCK:
+            if len(self._profiles) >= _MAX_CACHED_PROFILES:
+                self._profiles.pop(next(iter(self._profiles)), None)
+            self._profiles[sigma] = hit
+        return hit
+
+
+@dataclass(frozen=True)
+class BoardProfiles:
+    """The low-passed board as products of 1-D profiles, one per board axis.
+
+    The board is separable: its outline's coverage is ``α(x, y) = a_x(x) a_y(y)`` and its black
+    area ``e_x(x) e_y(y) + o_x(x) o_y(y)`` (even and odd squares along each axis, as
+    :func:`board_texture` rasterises it), so a Gaussian low-pass — a separable kernel — of either
+    is the product of the 1-D low-passed profiles. ``along_x`` (1, Nx, 3) and ``along_y``
+    (1, Ny, 3) float32 hold ``(a, e, o)`` per bin of ``1 / (PROFILE_BINS_PER_TEXEL · texels/mm)``
+    mm, zero beyond the outline padded for the blur's tails; ``affine`` (3, 3, homogeneous) maps
+    board mm ``(x, y, 1)`` to ``(bin along x, bin along y, 1)`` (OpenCV convention: 0 is a bin's
+    centre).
+    Then, premultiplied by coverage, the reflectance is ``ρα = α − (e_x e_y + o_x o_y)``.
+    """
+
+    along_x: np.ndarray
+    along_y: np.ndarray
+    affine: Array
+    half_extent_mm: tuple[float, float]  # the padded outline: |x|, |y| ≤ these where coverage > 0
+
+
+PROFILE_BINS_PER_TEXEL = 4
+"""Profile bins per texel of :class:`BoardTexture`: linear interpolation between bins a quarter
+texel apart is exact to ~1e-3 of the board's contrast after the low-pass (σ ≥ 1 texel at the
+simulator's distances), against ~1e-2 for bilinear sampling of the texture itself."""
+
+
+def _board_profiles(texture: BoardTexture, sigma_texels: float) -> BoardProfiles:
+    """:meth:`BoardTexture.profiles` without the cache."""
+    tables, offsets, half_extents = [], [], []
+    for axis, n_squares in ((0, texture.cols + 1), (1, texture.rows + 1)):
+        bins_per_mm = PROFILE_BINS_PER_TEXEL * texture.texels_per_mm[axis]
+        half = texture.size_mm[axis] / 2
+        pad_bins = PROFILE_BINS_PER_TEXEL * (math.ceil(3.0 * sigma_texels) + 1)
+        n = 2 * (math.ceil(half * bins_per_mm) + pad_bins)
+        lo = -n / 2 / bins_per_mm  # board mm of the first bin's left edge
+        edges = lo + np.arange(n + 1) / bins_per_mm
+        even, odd = _square_measure(edges, -n_squares / 2 * texture.square_mm, n_squares, texture.square_mm)
+        outline = np.diff(np.clip(edges, -half, half))
+        table = np.stack([outline, even, odd], axis=-1)[None].astype(np.float32) * np.float32(bins_per_mm)
+        sigma_bins = PROFILE_BINS_PER_TEXEL * sigma_texels
+        if sigma_bins > 0.2:
+            k = 2 * math.ceil(4.0 * sigma_bins) + 1  # a kernel along the profile only (height 1)
+            table = cv2.GaussianBlur(table, (k, 1), sigma_bins, borderType=cv2.BORDER_CONSTANT)
+        table.setflags(write=False)
+        tables.append(table)
+        offsets.append(-lo * bins_per_mm - 0.5)
+        half_extents.append(-lo)
+    sx, sy = (PROFILE_BINS_PER_TEXEL * v for v in texture.texels_per_mm)
+    affine = np.array([[sx, 0.0, offsets[0]], [0.0, sy, offsets[1]], [0.0, 0.0, 1.0]])
+    affine.setflags(write=False)
+    return BoardProfiles(tables[0], tables[1], affine, (half_extents[0], half_extents[1]))
 
 
 def _square_measure(edges: np.ndarray, first: float, n: int, square: float) -> tuple[np.ndarray, np.ndarray]:
@@ -177,14 +227,19 @@ _board_texture_cached = lru_cache(maxsize=8)(board_texture)
 _GRIDS: dict[tuple, tuple[np.ndarray, Array]] = {}
 
 
+_EYE4 = np.eye(4)
+_EYE4.setflags(write=False)
+_ZERO3 = np.zeros(3)
+_ZERO3.setflags(write=False)
+
+
 def _side_parameters(camera: StereoCamera, side: str) -> tuple[Array, Array, Array]:
-    """``(M, D, T_side_left)`` of one camera: intrinsics, distortion, and the left→side transform."""
+    """``(M, D, T_side_left)`` of one camera: intrinsics, distortion, and the left→side transform
+    (read-only arrays)."""
     if side == "left":
-        return camera.M1, camera.D1, np.eye(4)
+        return camera.M1, camera.D1, _EYE4
     if side == "right":
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = camera.R, camera.T
-        return camera.M2, camera.D2, T
+        return camera.M2, camera.D2, camera.T_right_left
     raise ValueError(f"side must be 'left' or 'right', got {side!r}")
 
 
@@ -247,27 +302,38 @@ def _max_texel_stretch(M: Array, T: Array, texture: BoardTexture) -> float:
     With ``J`` the 2×2 Jacobian of the pinhole projection w.r.t. board mm at a point, the texels
     per pixel are the singular values of ``diag(texels/mm) · J⁻¹``; the largest (the most
     compressed direction, at the farthest point) decides the pre-filter so nothing aliases.
+    Scalar arithmetic with the closed-form singular values of a 2×2 matrix, not numpy: for five
+    points numpy's per-call overhead is all the cost (≈ 0.2 ms a view with ``np.linalg.svd``,
+    ≈ 0.1 ms vectorised, ≈ 0.02 ms like this).
     """
-    R, t = T[:3, :3], T[:3, 3]
-    hx, hy = texture.size_mm[0] / 2, texture.size_mm[1] / 2
-    board = np.array([[0, 0], [-hx, -hy], [hx, -hy], [-hx, hy], [hx, hy]], float)
-    X = board @ R[:, :2].T + t  # (5, 3) camera frame
+    (r00, r01, _), (r10, r11, _), (r20, r21, _) = T[:3, :3].tolist()
+    tx, ty, tz = T[:3, 3].tolist()
+    fx, fy = float(M[0, 0]), float(M[1, 1])
     sx, sy = texture.texels_per_mm
+    hx, hy = texture.size_mm[0] / 2, texture.size_mm[1] / 2
     worst = 0.0
-    for p in X:
-        if p[2] <= 1e-6:
+    for bx, by in ((0.0, 0.0), (-hx, -hy), (hx, -hy), (-hx, hy), (hx, hy)):
+        x, y, z = r00 * bx + r01 * by + tx, r10 * bx + r11 * by + ty, r20 * bx + r21 * by + tz  # camera frame
+        if z <= 1e-6:
             continue
-        # d(u, v)/d(x, y)_board for u = fx X/Z + cx, v = fy Y/Z + cy (skew ignored).
-        J = np.empty((2, 2))
-        for k in range(2):
-            d = R[:, k]
-            J[0, k] = M[0, 0] * (d[0] * p[2] - p[0] * d[2]) / p[2] ** 2
-            J[1, k] = M[1, 1] * (d[1] * p[2] - p[1] * d[2]) / p[2] ** 2
-        s = np.linalg.svd(J, compute_uv=False)
-        if s[-1] <= 1e-12:
-            continue  # seen edge-on here
-        worst = max(worst, float(np.linalg.svd(np.diag([sx, sy]) @ np.linalg.inv(J), compute_uv=False)[0]))
+        # d(u, v)/d(x, y)_board for u = fx X/Z + cx, v = fy Y/Z + cy (skew ignored); column k: board axis k.
+        z2 = z * z
+        j00, j01 = fx * (r00 * z - x * r20) / z2, fx * (r01 * z - x * r21) / z2
+        j10, j11 = fy * (r10 * z - y * r20) / z2, fy * (r11 * z - y * r21) / z2
+        det = j00 * j11 - j01 * j10
+        if abs(det) <= 1e-12 * _largest_singular_value(j00, j01, j10, j11):
+            continue  # smallest singular value ≈ 0: seen edge-on here
+        # diag(sx, sy) · J⁻¹ with J⁻¹ = [[j11, −j01], [−j10, j00]] / det
+        s = _largest_singular_value(sx * j11 / det, -sx * j01 / det, -sy * j10 / det, sy * j00 / det)
+        worst = max(worst, s)
     return worst
+
+
+def _largest_singular_value(a: float, b: float, c: float, d: float) -> float:
+    """Largest singular value of the 2×2 matrix ``[[a, b], [c, d]]``."""
+    f = a * a + b * b + c * c + d * d  # σ₁² + σ₂²
+    g = a * d - b * c  # σ₁ σ₂
+    return math.sqrt((f + math.sqrt(max(f * f - 4 * g * g, 0.0))) / 2)
 
 
 # ----------------------------------------------------------------------------------- render
@@ -311,7 +377,7 @@ def render_view(
     if prepared is None:
         image = bg.copy()  # the plane passes through the camera centre: seen edge-on, invisible
     else:
-        window = _board_window(camera, side, T, *prepared[:2]) if crop else None
+        window = _board_window(camera, side, T, prepared[0]) if crop else None
         patch = _composite(camera, side, prepared, bg, levels, window)
         if window is None:
             image = patch
@@ -328,38 +394,60 @@ def render_view(
 
 def _finish(image: np.ndarray, blur_sigma_px: float, noise_sigma: float, noise: np.ndarray | None) -> np.ndarray:
     """Optical blur, then ``noise_sigma`` × unit ``noise`` (same shape), rounded to uint8."""
-    if blur_sigma_px > 0:
-        image = cv2.GaussianBlur(image, (0, 0), blur_sigma_px)
+    return _add_noise(_blur(image, blur_sigma_px), noise_sigma, noise)
+
+
+def _blur(image: np.ndarray, blur_sigma_px: float) -> np.ndarray:
+    """The optical (lens + sensor) Gaussian blur of a float32 image, σ in pixels (a new array)."""
+    return cv2.GaussianBlur(image, (0, 0), blur_sigma_px) if blur_sigma_px > 0 else image.copy()
+
+
+def _add_noise(image: np.ndarray, noise_sigma: float, noise: np.ndarray | None) -> np.ndarray:
+    """``image + noise_sigma · noise`` rounded to the nearest grey level and saturated, uint8."""
     if noise is not None and noise_sigma > 0:
-        image += noise * np.float32(noise_sigma)
-    image += np.float32(0.5)  # round, not truncate, in the conversion below
-    np.clip(image, 0.0, 255.0, out=image)
-    return image.astype(np.uint8)
+        # One OpenCV pass (sum, rounding, saturation) instead of four numpy passes.
+        return cv2.addWeighted(image, 1.0, noise, float(noise_sigma), 0.0, dtype=cv2.CV_8U)
+    return np.clip(image + np.float32(0.5), 0.0, 255.0).astype(np.uint8)  # + ½: round, not truncate
 
 
 def _prepare(camera: StereoCamera, side: str, T: Array, texture: BoardTexture):
-    """``(coverage, affine, G, front)`` for the platform pose ``T`` in this camera, or None when
-    the board's plane passes through the camera centre (seen edge-on: invisible)."""
+    """``(profiles, G, front)`` for the platform pose ``T`` in this camera, or None when the
+    board's plane passes through the camera centre (seen edge-on: invisible). ``G`` (3, 3) maps a
+    normalised ray to the profiles' bins (homogeneous); ``front``: the printed side is seen."""
     M, _, _ = _side_parameters(camera, side)
-    r1, r2, r3, t = T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3]
+    r3, t = T[:3, 2], T[:3, 3]
     # The plane z = 0 maps to the camera as X = [r1 r2 t] (x, y, 1); invert it for the rays.
-    B = np.column_stack([r1, r2, t])
+    B = T[:3, [0, 1, 3]]
     # det B = r3 · t: the signed distance (mm) from the board plane to the camera centre, > 0 when
     # the camera is on the platform's −z side, where it sees the printed face.
     distance = float(r3 @ t)
     if abs(distance) < 1e-6 * max(float(np.linalg.norm(t)), 1.0):
         return None
-    sigma_tex = ANTIALIAS_SIGMA * _max_texel_stretch(M, T, texture)
-    cov, affine = texture.prefiltered(sigma_tex)
-    A = np.vstack([affine, [0.0, 0.0, 1.0]])
-    G = A @ np.linalg.inv(B)  # normalised ray → texture pixel (homogeneous)
-    return cov, affine, G, distance > 0.0
+    profiles = texture.profiles(ANTIALIAS_SIGMA * _max_texel_stretch(M, T, texture))
+    G = profiles.affine @ np.linalg.inv(B)  # normalised ray → profile bins (homogeneous)
+    return profiles, G, distance > 0.0
+
+
+_ZEROS: dict[tuple[int, int], np.ndarray] = {}
+
+
+def _zeros(shape: tuple[int, int]) -> np.ndarray:
+    """A read-only float32 array of zeros (the row map of a 1-row :func:`cv2.remap`), cached."""
+    z = _ZEROS.get(shape)
+    if z is None:
+        z = np.zeros(shape, np.float32)
+        z.setflags(write=False)
+        with _CACHE_LOCK:
+            if len(_ZEROS) >= 16:
+                _ZEROS.pop(next(iter(_ZEROS)), None)
+            _ZEROS[shape] = z
+    return z
 
 
 def _composite(camera: StereoCamera, side: str, prepared, bg: np.ndarray, levels, window) -> np.ndarray:
     """The board over the background (float32, before blur and noise), inside ``window`` =
     ``(x0, y0, x1, y1)`` pixels (None: the whole image); ``bg`` is the whole background."""
-    cov, _, G, front = prepared
+    profiles, G, front = prepared
     grid, box = _grid_and_box(camera, side)
     if window is not None:
         x0, y0, x1, y1 = window
@@ -367,33 +455,42 @@ def _composite(camera: StereoCamera, side: str, prepared, bg: np.ndarray, levels
     maps = cv2.perspectiveTransform(grid, G)
     # The third homogeneous coordinate of G·(x_n, y_n, 1) is 1/depth of the hit point (the
     # affine A leaves it alone): rays with w ≤ 0 hit the plane behind the camera, and
-    # perspectiveTransform would still return a (mirrored) texture point for them.
+    # perspectiveTransform would still return a (mirrored) board point for them.
     # w is linear in (x_n, y_n), so its minimum over the grid's bounding box is at a corner.
     if (box @ G[2]).min() <= 1e-9:
         wgt = grid[..., 0] * np.float32(G[2, 0]) + grid[..., 1] * np.float32(G[2, 1]) + np.float32(G[2, 2])
-        maps[wgt <= 1e-9] = -1e4  # far outside the texture: coverage 0
-    sampled = cv2.remap(cov, maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    alpha = sampled[..., 1]
+        maps[wgt <= 1e-9] = -1e4  # far outside the board: coverage 0
+    # Each pixel's board point looks up the two 1-D profiles (linear interpolation by cv2.remap
+    # on a 1-row image; zero beyond them): a few kB that stay in cache, where sampling a 2-D
+    # texture 3–8× finer than the image missed the cache on almost every pixel (2–3× slower).
+    u, v = cv2.split(maps)
+    zeros = _zeros(u.shape)
+    along_x = cv2.remap(profiles.along_x, u, zeros, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    along_y = cv2.remap(profiles.along_y, v, zeros, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    alpha, even, odd = cv2.split(cv2.multiply(along_x, along_y))  # α, e_x e_y, o_x o_y
     black, white = (float(v) for v in levels)
+    # bg (1 − α) + black α + (white − black) ρα, with ρα = α − (e_x e_y + o_x o_y) the
+    # premultiplied reflectance; the back of the board is BACK_GREY card.
     if front:
-        # bg (1 − α) + black α + (white − black) ρα, with ρα the premultiplied reflectance.
-        image = (np.float32(black) - bg) * alpha
-        image += bg
-        image += np.float32(white - black) * sampled[..., 0]
+        image = cv2.addWeighted(alpha, white, cv2.add(even, odd), black - white, 0.0)
     else:
-        image = (np.float32(BACK_GREY) - bg) * alpha
-        image += bg
-    return image
+        image = cv2.multiply(alpha, BACK_GREY)
+    image = cv2.add(image, bg)
+    return cv2.subtract(image, cv2.multiply(bg, alpha), dst=image)
 
 
 class LiveRenderer:
-    """Rendering for the live simulator (the service's simulated camera, ~1–2 ms an image).
+    """Rendering for the live simulator (the service's simulated camera and the tracking worker).
 
     The background outside the board is rendered once per camera — blurred, with noise drawn
     once — and only a window around the board is rendered per frame (blur and fresh noise from a
     :class:`NoiseBank` inside it). Inside the window the pixels are :func:`render_view`'s; outside
-    it the noise is frozen, which no detector or tracker looks at. Statistics over many frames
-    (tests, benchmarks) use :func:`render_pair`.
+    it the noise is frozen, which no detector or tracker looks at. While the board stands still
+    (the same ``T_camera_platform``, bit for bit) the blurred window is reused and only the noise
+    is drawn afresh: the pixels are those a new render would give. Statistics over many frames
+    (tests, benchmarks) use :func:`render_pair`. Cost on one core (``benchmarks/results/
+    simulator.md``): ~2.5 ms a view while the board moves, two thirds of it the window's profile
+    lookups, ~0.4 ms standing still.
     """
 
     def __init__(self, camera: StereoCamera, rows: int, cols: int, square_mm: float, *, seed: int = 0, **options):
@@ -407,40 +504,65 @@ class LiveRenderer:
         self.levels = options.get("levels", DEFAULT_LEVELS)
         self.bg = default_background(w, h)
         self.static = {side: self._finish(self.bg.copy(), fresh=True) for side in ("left", "right")}
+        # Per side: (the pose's bytes, its blurred window without noise, where it goes), see _window.
+        self._last: dict[str, tuple[bytes, np.ndarray | None, tuple[int, ...] | None]] = {}
 
     def _finish(self, image: np.ndarray, *, fresh: bool = False) -> np.ndarray:
         """:func:`_finish` with fresh noise (the static background, once) or from the bank."""
-        noise = None
-        if self.noise_sigma > 0:
-            noise = (
-                self.rng.standard_normal(image.shape, dtype=np.float32)
-                if fresh
-                else self.noise.draw(self.rng, image.shape)
-            )
-        return _finish(image, self.blur, self.noise_sigma, noise)
+        return _add_noise(_blur(image, self.blur), self.noise_sigma, self._noise(image.shape, fresh=fresh))
 
-    def render(self, T_camera_platform: Array, side: str) -> np.ndarray:
-        _, _, T_side_left = _side_parameters(self.camera, side)
-        T = T_side_left @ np.asarray(T_camera_platform, dtype=float)
+    def _noise(self, shape: tuple[int, int], *, fresh: bool = False) -> np.ndarray | None:
+        if self.noise_sigma <= 0:
+            return None
+        return self.rng.standard_normal(shape, dtype=np.float32) if fresh else self.noise.draw(self.rng, shape)
+
+    def _window(self, T: Array, side: str) -> tuple[np.ndarray | None, tuple[int, ...] | None]:
+        """``(blurred, box)``: the board's padded window of one view, blurred, before noise
+        (float32), and ``box = (x0, y0, x1, y1, X0, Y0)``: its inside ``[x0, x1) × [y0, y1)``
+        goes into the image, and its own origin is the image pixel ``(X0, Y0)``. ``box`` None:
+        ``blurred`` is the whole image; ``blurred`` None: the board is invisible (the static
+        background)."""
         prepared = _prepare(self.camera, side, T, self.texture)
-        window = None if prepared is None else _board_window(self.camera, side, T, *prepared[:2])
+        if prepared is None:
+            return None, None
+        window = _board_window(self.camera, side, T, prepared[0])
         if window is None:
-            if prepared is None:
-                return self.static[side].copy()
-            return self._finish(_composite(self.camera, side, prepared, self.bg, self.levels, None))
+            return _blur(_composite(self.camera, side, prepared, self.bg, self.levels, None), self.blur), None
         w, h = self.camera.image_size
         pad = math.ceil(3 * self.blur) + 2  # the blur reaches this far out of the window
         x0, y0, x1, y1 = window
         X0, Y0, X1, Y1 = max(x0 - pad, 0), max(y0 - pad, 0), min(x1 + pad, w), min(y1 + pad, h)
-        patch = self._finish(_composite(self.camera, side, prepared, self.bg, self.levels, (X0, Y0, X1, Y1)))
-        out = self.static[side].copy()
+        blurred = _blur(_composite(self.camera, side, prepared, self.bg, self.levels, (X0, Y0, X1, Y1)), self.blur)
         # Keep the padded patch's inside only where the blur saw real neighbours (image borders are real).
         ix0, iy0 = (x0 if X0 > 0 else 0), (y0 if Y0 > 0 else 0)
         ix1, iy1 = (x1 if X1 < w else w), (y1 if Y1 < h else h)
-        out[iy0:iy1, ix0:ix1] = patch[iy0 - Y0 : iy1 - Y0, ix0 - X0 : ix1 - X0]
+        return blurred, (ix0, iy0, ix1, iy1, X0, Y0)
+
+    def render(self, T_camera_platform: Array, side: str) -> np.ndarray:
+        """One view (height, width) uint8 of the board at ``T_camera_platform`` (4, 4), left camera frame."""
+        T_cp = np.asarray(T_camera_platform, dtype=float)
+        key = T_cp.tobytes()
+        last = self._last.get(side)
+        if last is not None and last[0] == key:
+            _, blurred, box = last
+        else:
+            _, _, T_side_left = _side_parameters(self.camera, side)
+            blurred, box = self._window(T_side_left @ T_cp, side)
+            self._last[side] = (key, blurred, box)
+        if blurred is None:
+            return self.static[side].copy()
+        # Noise for the whole padded window, as the blur's; only its inside is used.
+        noise = self._noise(blurred.shape)
+        if box is None:
+            return _add_noise(blurred, self.noise_sigma, noise)
+        x0, y0, x1, y1, X0, Y0 = box
+        inside = (slice(y0 - Y0, y1 - Y0), slice(x0 - X0, x1 - X0))
+        out = self.static[side].copy()
+        out[y0:y1, x0:x1] = _add_noise(blurred[inside], self.noise_sigma, None if noise is None else noise[inside])
         return out
 
     def render_pair(self, T_camera_platform: Array) -> tuple[np.ndarray, np.ndarray]:
+        """``(left, right)`` uint8 images of the board at ``T_camera_platform`` (4, 4)."""
         return self.render(T_camera_platform, "left"), self.render(T_camera_platform, "right")
 
 
@@ -465,35 +587,50 @@ class NoiseBank:
 
 
 def _board_window(
-    camera: StereoCamera, side: str, T: Array, coverage: np.ndarray, affine: Array
+    camera: StereoCamera, side: str, T: Array, profiles: BoardProfiles
 ) -> tuple[int, int, int, int] | None:
-    """Pixel box ``(x0, y0, x1, y1)`` holding every pixel whose ray can hit the (padded) texture.
+    """Pixel box ``(x0, y0, x1, y1)`` holding every pixel whose ray can hit the (padded) board.
 
-    The texture's outline (its padded coverage array, board mm through ``affine``⁻¹) is sampled
-    along its edges, moved into this camera by ``T`` and projected with the lens distortion; the
-    box around it grows by 3 px. None (sample every pixel) when part of the outline is at or
-    behind the camera plane, where a box of projections means nothing.
+    The profiles' outline (``half_extent_mm``, where coverage ends) is sampled along its edges,
+    moved into this camera by ``T`` and projected with the lens distortion; the box around it
+    grows by 3 px. None (sample every pixel) when part of the outline is at or behind the camera
+    plane, where a box of projections means nothing.
     """
-    h_tex, w_tex = coverage.shape[:2]
-    s = np.linspace(-1.0, 1.0, 17)  # 16 segments per edge: distortion bends the edges
-    u = np.concatenate([s, s, -np.ones_like(s), np.ones_like(s)])
-    v = np.concatenate([-np.ones_like(s), np.ones_like(s), s, s])
-    tex = np.stack([(u + 1) / 2 * w_tex - 0.5, (v + 1) / 2 * h_tex - 0.5], axis=1)
-    A = np.vstack([affine, [0.0, 0.0, 1.0]])
-    xy = (np.linalg.inv(A) @ np.column_stack([tex, np.ones(len(tex))]).T)[:2].T  # board mm
-    pts = np.column_stack([xy, np.zeros(len(xy))]) @ T[:3, :3].T + T[:3, 3]
+    xy = _outline_mm(profiles.half_extent_mm)
+    pts = xy @ T[:3, :2].T + T[:3, 3]  # z = 0 on the board
     if pts[:, 2].min() <= 1.0:
         return None
     M, D, _ = _side_parameters(camera, side)
-    px, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), M, D)
+    px, _ = cv2.projectPoints(pts, _ZERO3, _ZERO3, M, D)
     px = px.reshape(-1, 2)
+    (u0, v0), (u1, v1) = px.min(0).tolist(), px.max(0).tolist()
     w, h = camera.image_size
-    x0, y0 = np.floor(px.min(0) - 3).astype(int)
-    x1, y1 = np.ceil(px.max(0) + 4).astype(int)
-    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+    x0, y0 = max(math.floor(u0 - 3), 0), max(math.floor(v0 - 3), 0)
+    x1, y1 = min(math.ceil(u1 + 4), w), min(math.ceil(v1 + 4), h)
     if x1 <= x0 or y1 <= y0:
         return (0, 0, 1, 1)  # off the image: one pixel (the background everywhere else)
-    return int(x0), int(y0), int(x1), int(y1)
+    return x0, y0, x1, y1
+
+
+_OUTLINES: dict[tuple[float, float], np.ndarray] = {}
+
+
+def _outline_mm(half_extent_mm: tuple[float, float]) -> np.ndarray:
+    """Points (68, 2) along the rectangle ``|x| ≤ hx, |y| ≤ hy`` (board mm), 16 segments per edge
+    (distortion bends the edges in the image); cached, as the few array constructions cost more
+    than the projection they feed."""
+    hit = _OUTLINES.get(half_extent_mm)
+    if hit is None:
+        s = np.linspace(-1.0, 1.0, 17)
+        u = np.concatenate([s, s, -np.ones_like(s), np.ones_like(s)])
+        v = np.concatenate([-np.ones_like(s), np.ones_like(s), s, s])
+        hit = np.stack([u * half_extent_mm[0], v * half_extent_mm[1]], axis=1)
+        hit.setflags(write=False)
+        with _CACHE_LOCK:
+            if len(_OUTLINES) >= 64:
+                _OUTLINES.pop(next(iter(_OUTLINES)), None)
+            _OUTLINES[half_extent_mm] = hit
+    return hit
 
 
 def render_pair(

@@ -202,28 +202,37 @@ class Tracker:
         if self._last is None:
             return None
         _, lp, rp = self._last
-        motion = self._motion if self._motion is not None else (np.zeros_like(lp), np.zeros_like(rp))
+        motion = self._motion if self._motion is not None else (0.0, 0.0)
         out = []
         for img, prev, step in ((left_img, lp, motion[0]), (right_img, rp, motion[1])):
             guess = prev + step
             grid = prev.reshape(self.rows, self.cols, 2)
-            spacing = float(np.median(np.linalg.norm(np.diff(grid, axis=1), axis=2)))
-            win = int(np.clip(0.4 * spacing, 2, 11))
+            step_x = grid[:, 1:] - grid[:, :-1]
+            spacing = _median(np.hypot(step_x[..., 0], step_x[..., 1]).ravel())
+            win = min(max(int(0.4 * spacing), 2), 11)
             gray = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-            if not self.camera.in_image(guess, 3).all():
+            if not self._all_inside(guess):
                 return None
             crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 1e-3)
-            ref = cv2.cornerSubPix(gray, guess.astype(np.float32).reshape(-1, 1, 2).copy(), (win, win), (-1, -1), crit)
+            ref = cv2.cornerSubPix(gray, guess.astype(np.float32).reshape(-1, 1, 2), (win, win), (-1, -1), crit)
             ref = ref.reshape(-1, 2).astype(np.float64)
             # A corner that moved by a third of a square from where it was expected may have
             # jumped to a neighbour, and cornerSubPix "refines" happily on a frame without a
             # board: detect instead.
-            if np.max(np.linalg.norm(ref - guess, axis=1)) > spacing / 3 or not self.camera.in_image(ref, 3).all():
+            moved = ref - guess
+            if float(np.max(np.hypot(moved[:, 0], moved[:, 1]))) > spacing / 3 or not self._all_inside(ref):
                 return None
             if verify_grid(gray, ref, self.rows, self.cols):
                 return None
             out.append(ref)
         return out[0], out[1]
+
+    def _all_inside(self, pixels: Array, margin: float = 3.0) -> bool:
+        """``camera.in_image(pixels, margin).all()`` from the corners' bounding box (two numpy
+        calls instead of eight: this runs four times a tracked frame)."""
+        (x0, y0), (x1, y1) = pixels.min(axis=0).tolist(), pixels.max(axis=0).tolist()
+        w, h = self.camera.image_size
+        return x0 >= margin and y0 >= margin and x1 <= w - 1 - margin and y1 <= h - 1 - margin
 
     def _detect(self, img: np.ndarray, roi) -> BoardDetection:
         return detect_board(img, self.rows, self.cols, detector=self.detector, roi=roi, thorough=False)
@@ -235,9 +244,8 @@ class Tracker:
         if pred is not None:
             attempts.append(("predicted", lambda: pred))
         if self._last is not None:
-            size = self.camera.image_size
-            rois = (board_roi(self._last[1], size), board_roi(self._last[2], size))
-            attempts.append(("window", lambda: self._both(frame, rois)))
+            size, (_, lp, rp) = self.camera.image_size, self._last  # the last board, whenever it runs
+            attempts.append(("window", lambda: self._both(frame, (board_roi(lp, size), board_roi(rp, size)))))
         attempts.append(("full", lambda: self._both(frame, (None, None))))
         status, reason = "not_found", "no chessboard of that size was found"
         for name, attempt in attempts:
@@ -267,6 +275,13 @@ class Tracker:
         if not dr.ok:
             return dr
         return dl.corners, dr.corners
+
+
+def _median(values: Array) -> float:
+    """``np.median`` of a 1-D array, from one sort (np.median's generality costs ~5× that at 48 values)."""
+    s = np.sort(values)
+    n = len(s)
+    return float(s[n // 2]) if n % 2 else float((s[n // 2 - 1] + s[n // 2]) / 2)
 
 
 def track(source: FrameSource, tracker: Tracker, *, max_frames: int | None = None) -> Iterator[TrackedPose]:
