@@ -137,6 +137,35 @@ class SimulatedRobot:
         return self.model.forward(q, p, self.T_a, self.T_b)
 
 
+class SimulatedImages:
+    """What the simulated stereo rig sees of the simulated robot at given joints: the chessboard
+    rendered by :class:`calib_core.vision.render.LiveRenderer` where it lies inside both images,
+    a plain background elsewhere. The last joints' platform pose and visibility are kept, so a
+    robot standing still costs only the rendering (fresh noise on the same board)."""
+
+    def __init__(self, model: HybridRobot, T_a: Array, T_b: Array, camera: StereoCamera, *, seed: int):
+        from calib_core.vision.render import LiveRenderer
+
+        self.model, self.T_a, self.T_b, self.camera = model, T_a, T_b, camera
+        square = float(np.linalg.norm(model.pattern[1] - model.pattern[0]))  # row-major grid
+        self._renderer = LiveRenderer(camera, model.pattern_rows, model.pattern_cols, square, seed=seed)
+        self._view = IN_IMAGES.seen_by(camera)
+        w, h = camera.image_size
+        self._blank = np.full((h, w), 40, np.uint8)
+        self._last: tuple[Array, Array | None] | None = None  # (joints, platform pose if visible)
+
+    def pair(self, q_serial: Array, q_parallel: Array) -> tuple[np.ndarray, np.ndarray]:
+        """The left and right images (uint8) with the robot at ``(q_serial, q_parallel)``."""
+        q = np.concatenate([q_serial, q_parallel])
+        if self._last is None or not np.array_equal(q, self._last[0]):
+            T = self.model.forward(q_serial, q_parallel, self.T_a, self.T_b)
+            self._last = (q, T if visible(self.model, T[None], self._view)[0] else None)
+        T = self._last[1]
+        if T is None:
+            return self._blank, self._blank.copy()
+        return self._renderer.render_pair(T)
+
+
 class SimulatedCamera:
     """The simulator's stereo rig looking at the simulated robot's chessboard."""
 
@@ -148,14 +177,9 @@ class SimulatedCamera:
         seed: int = 3,
         clock: Callable[[], float] = time.monotonic,
     ):
-        from calib_core.vision.render import LiveRenderer
-
         self.robot, self.clock = robot, clock
         self.camera = camera or default_stereo_camera()
-        self.rows, self.cols = robot.model.pattern_rows, robot.model.pattern_cols
-        self.square = float(np.linalg.norm(robot.model.pattern[1] - robot.model.pattern[0]))  # row-major grid
-        self.view = IN_IMAGES.seen_by(self.camera)
-        self._renderer = LiveRenderer(self.camera, self.rows, self.cols, self.square, seed=seed)
+        self._images = SimulatedImages(robot.model, robot.T_a, robot.T_b, self.camera, seed=seed)
         self._lock = threading.Lock()  # the renderer's generator is not thread-safe
         self.alive = True  # False: a dead camera (no frames)
 
@@ -163,13 +187,9 @@ class SimulatedCamera:
         if not self.alive:
             return None
         t = self.clock()
-        T = self.robot.true_platform_pose()
-        w, h = self.camera.image_size
-        if not visible(self.robot.model, T[None], self.view)[0]:
-            blank = np.full((h, w), 40, np.uint8)
-            return StereoFrame(blank, blank.copy(), t)
+        q, p = self.robot.joints()
         with self._lock:
-            left, right = self._renderer.render_pair(T)
+            left, right = self._images.pair(q, p)
         return StereoFrame(left, right, t)
 
 

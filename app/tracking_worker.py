@@ -104,21 +104,15 @@ def _worker(spec: WorkerSpec, parent: int, joints, alive, poses, control) -> Non
 
     prioritise_this_thread()  # the worker's one thread
     cv2.setNumThreads(1)  # one core's worth of work: OpenCV's thread pool would only fight the service
+    from app.hardware import SimulatedImages
     from calib_core.formats import parse_robot
     from calib_core.vision.camera import default_stereo_camera
-    from calib_core.vision.render import LiveRenderer
     from calib_core.vision.tracking import StereoFrame, Tracker
-    from calib_core.workspace import IN_IMAGES, visible
 
     robot = parse_robot(spec.robot_description)
-    T_a, T_b = np.asarray(spec.T_a), np.asarray(spec.T_b)
     camera = default_stereo_camera()
-    square = float(np.linalg.norm(robot.pattern[1] - robot.pattern[0]))
-    renderer = LiveRenderer(camera, robot.pattern_rows, robot.pattern_cols, square, seed=11)
+    images = SimulatedImages(robot, np.asarray(spec.T_a), np.asarray(spec.T_b), camera, seed=11)
     tracker = Tracker(camera, robot.pattern, robot.pattern_rows, robot.pattern_cols)
-    view = IN_IMAGES.seen_by(camera)
-    w, h = camera.image_size
-    blank = np.full((h, w), 40, np.uint8)
     period = 1.0 / spec.rate_hz
     q = _read_joints(joints)  # published before the spawn
     if q is None:
@@ -129,13 +123,8 @@ def _worker(spec: WorkerSpec, parent: int, joints, alive, poses, control) -> Non
         if alive.value:
             fresh = _read_joints(joints)
             q = q if fresh is None else fresh  # torn on every try (cannot last): the last joints
-            qs, qp = q[: spec.n_serial], q[spec.n_serial :]
-            T = robot.forward(qs, qp, T_a, T_b)
             t = time.monotonic()
-            if visible(robot, T[None], view)[0]:
-                left, right = renderer.render_pair(T)
-            else:
-                left, right = blank, blank
+            left, right = images.pair(q[: spec.n_serial], q[spec.n_serial :])
             tp = tracker.process(StereoFrame(left, right, t))
             try:
                 poses.send(
