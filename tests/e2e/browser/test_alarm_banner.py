@@ -4,9 +4,8 @@ technician) while the page is open.
 However many alarm lines there are, the banner keeps its own space above the page and never lies
 over a control: the alarm list shows a few lines and scrolls inside, and the capture and solve
 buttons, scrolled into view at the top, middle or bottom of the page, are what the pointer hits at
-their centre. This holds for today's service (each e-stop an alarm of its own: 25 lines) and for a
-service that coalesces the alarms of one kind (one line with its count); the count itself is
-checked only by the second test, once the service sends it.
+their centre (the layout test holds whether the service coalesces alarms or lists every repeat).
+The service coalesces the alarms of one kind: the second test checks the one line with its count.
 """
 
 from __future__ import annotations
@@ -117,11 +116,9 @@ def test_a_flood_of_alarms_never_covers_the_controls(live_service, page, expect,
 
 
 def test_repeated_alarms_show_as_one_line_with_their_count(live_service, page, expect, technician):
-    """Effective once the service coalesces alarms by kind (``count`` and ``first_time`` in
-    ``GET /mode``); skipped against a service that lists every repeat as an alarm of its own."""
+    """The service coalesces the alarms of one kind (``count`` and ``first_time`` in ``GET /mode``);
+    the page shows them as one line with the count and the first and last time."""
     alarms = _flood(technician)
-    if not all("count" in a for a in alarms):
-        pytest.skip("the service does not coalesce alarms yet (no 'count' in GET /mode's alarms)")
     (counted,) = [a for a in alarms if a["name"] == "estop"]  # one alarm for the kind ...
     assert counted["count"] == ESTOPS, counted  # ... counting the e-stops since the acknowledgement
     _sign_in(page, live_service, "technician", expect)
