@@ -46,31 +46,15 @@ itself under ``taskset -c 0`` (``--core N``; ``--no-pin`` turns it off) with one
 from __future__ import annotations
 
 import os
-import shutil
 import sys
 
+from vision.pinning import pin_to_one_core  # the standard library only: numpy is not loaded yet
+
 PIN_ENV = "BENCH_SIMULATOR_PINNED"
-THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS")
-
-
-def pin_to_one_core(argv: list[str]) -> None:
-    """Re-run this script on one core (taskset), with one BLAS/OpenMP thread, before numpy loads."""
-    if os.environ.get(PIN_ENV) or "--no-pin" in argv:
-        return
-    core = argv[argv.index("--core") + 1] if "--core" in argv else "0"
-    env = dict(os.environ)
-    env.update({v: "1" for v in THREAD_VARS})
-    taskset = shutil.which("taskset")
-    if taskset:
-        env[PIN_ENV] = f"taskset -c {core}"
-        os.execve(taskset, [taskset, "-c", core, sys.executable, *argv], env)
-    os.sched_setaffinity(0, {int(core)})
-    env[PIN_ENV] = f"os.sched_setaffinity({{{core}}})"
-    os.execve(sys.executable, [sys.executable, *argv], env)
 
 
 if __name__ == "__main__":
-    pin_to_one_core(sys.argv)
+    pin_to_one_core(sys.argv, env_var=PIN_ENV)
 
 import argparse  # noqa: E402
 import datetime as dt  # noqa: E402

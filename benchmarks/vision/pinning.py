@@ -17,19 +17,20 @@ PIN_ENV = "BENCH_VISION_PINNED"
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS")
 
 
-def pin_to_one_core(argv: list[str]) -> None:
-    """Re-run this script on one core (taskset), with one BLAS/OpenMP thread, before numpy loads."""
-    if os.environ.get(PIN_ENV) or "--no-pin" in argv:
+def pin_to_one_core(argv: list[str], *, env_var: str = PIN_ENV) -> None:
+    """Re-run this script on one core (taskset), with one BLAS/OpenMP thread, before numpy loads;
+    the re-executed process has ``env_var`` set to how it was pinned."""
+    if os.environ.get(env_var) or "--no-pin" in argv:
         return
     core = argv[argv.index("--core") + 1] if "--core" in argv else "0"
     env = dict(os.environ)
     env.update({v: "1" for v in THREAD_VARS})
     taskset = shutil.which("taskset")
     if taskset:
-        env[PIN_ENV] = f"taskset -c {core}"
+        env[env_var] = f"taskset -c {core}"
         os.execve(taskset, [taskset, "-c", core, sys.executable, *argv], env)
     os.sched_setaffinity(0, {int(core)})
-    env[PIN_ENV] = f"os.sched_setaffinity({{{core}}})"
+    env[env_var] = f"os.sched_setaffinity({{{core}}})"
     os.execve(sys.executable, [sys.executable, *argv], env)
 
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.supervisor.regions import Box, Capsule, Mesh, Sphere, icosphere
+from app.supervisor.regions import Capsule, Mesh
 from app.viewer.geometry import (
     MM,
     RESIDUAL_STOPS,
@@ -25,8 +25,9 @@ from app.viewer.geometry import (
     residual_stats,
     triglide_drawing,
 )
-from calib_core.se3 import exp_se3
 from calib_core.simulate import SimulationConfig
+
+from ..supervisor.test_regions import NEAREST_REGIONS
 
 TOL_MM = 1e-9
 
@@ -131,28 +132,6 @@ def test_residual_segments_and_stats():
 
 
 # ------------------------------------------------------------------------------- regions
-def _cube(centre, half: float) -> Mesh:
-    """An axis-aligned cube as a 12-triangle mesh (vertex and edge regions are exercised)."""
-    v = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float) * half + centre
-    faces = [(0, 1, 3), (0, 3, 2), (4, 6, 7), (4, 7, 5), (0, 4, 5), (0, 5, 1)]
-    faces += [(2, 3, 7), (2, 7, 6), (0, 2, 6), (0, 6, 4), (1, 5, 7), (1, 7, 3)]
-    return Mesh(v, np.array(faces), "cube")
-
-
-REGIONS = [
-    Sphere(np.array([10.0, -20.0, 900.0]), 40.0, "sphere"),
-    Box(
-        np.array([0.0, 50.0, 950.0]),
-        np.array([30.0, 10.0, 20.0]),
-        exp_se3(np.r_[0, 0, 0, 0.3, -0.5, 0.9])[:3, :3],
-        "box",
-    ),
-    Capsule(np.array([-40.0, 0.0, 900.0]), np.array([40.0, 30.0, 1000.0]), 15.0, "capsule"),
-    icosphere(np.array([0.0, 0.0, 1000.0]), 50.0, 2, "ico320"),
-    _cube(np.array([5.0, 5.0, 950.0]), 25.0),
-]
-
-
 def test_capsule_mesh_is_the_capsules_closed_outward_surface():
     for a, b in ((np.array([0.0, 0, 900]), np.array([30.0, 10, 960])), (np.array([5.0, 5, 5]),) * 2):
         cap = Capsule(a, b, 12.0)
@@ -170,7 +149,7 @@ def test_capsule_mesh_is_the_capsules_closed_outward_surface():
 
 
 def test_region_drawings_are_in_metres_and_translucent():
-    for region in REGIONS:
+    for region in NEAREST_REGIONS:  # one of each kind (the regions' own tests)
         kind, kw = region_drawing(region)
         assert kw["opacity"] == pytest.approx(0.3)
         if kind == "icosphere":
