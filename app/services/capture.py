@@ -111,7 +111,7 @@ class CaptureService:
                 held_s += now - last
                 if commanded:
                     commanded = False
-                    self.hub.publish("capture", session=session_id, state="held", reason=sup.status()["reason"])
+                    self.hub.publish("capture", session=session_id, state="held", reason=sup.hold_reason)
                 if held_s > HOLD_LIMIT_S:
                     raise CaptureTimeout(f"the robot was held for {held_s:.0f} s (tracking stale): capture given up")
             else:

@@ -139,6 +139,11 @@ class Change:
     time: float
 
     @property
+    def hold_reason(self) -> str | None:
+        """Why the motion is held (the holding event's reason), or None."""
+        return self._hold_reason
+
+    @property
     def motion_permitted(self) -> bool:
         """Whether the robot may move now (by itself or driven): calibrating, active or tele-surgical, not held."""
         return self.mode in MOTION_MODES and not self.held
@@ -328,6 +333,11 @@ class Supervisor:
     def held(self) -> bool:
         """Motion held inside the mode (calibrating while tracking is stale, until it is fresh again)."""
         return self._held
+
+    @property
+    def hold_reason(self) -> str | None:
+        """Why the motion is held (the holding event's reason), or None."""
+        return self._hold_reason
 
     @property
     def motion_permitted(self) -> bool:
