@@ -379,3 +379,28 @@ def test_413_for_a_streamed_body_over_the_limit(small):
     r = small.client.post(API + "/mode", headers=small.auth("surgeon") | JSON, content=chunks())
     assert r.status_code == 413, f"{r.status_code} {r.text}"
     assert r.json() == {"detail": f"request body over the limit of {LIMIT} bytes", "code": "body_too_large"}
+
+
+def test_a_capture_frame_without_a_measurable_board_is_409_not_422(service, sid):
+    """A valid capture whose stereo pair shows no board (the board left the images, a hand in
+    front) is a state of the world, not bad input: 409 ``board_not_measured``, nothing stored."""
+    from app.errors import BoardNotMeasured, http_error
+    from app.hardware import SimulatedImages
+
+    rt = service.app.state.runtime
+    capture = service.app.state.capture
+    robot = rt.robot
+    images = SimulatedImages(robot, rt.hardware.robot.T_a, rt.hardware.robot.T_b, rt.stereo, seed=1)
+    q, p = (np.asarray(v) for v in rt.hardware.robot.joints())
+    q_away = q.copy()
+    q_away[0] = robot.serial.limits[0, 1]  # the base turned to its limit: the board leaves the images
+    left, right = images.pair(q_away, p)
+    assert left.std() == 0 and right.std() == 0  # nothing but the background
+    from calib_core.vision.tracking import StereoFrame
+
+    before = service.get(f"/calibrations/{sid}").json()["pose_count"]
+    with pytest.raises(BoardNotMeasured) as info:
+        capture._measure_and_store(sid, StereoFrame(left, right, 0.0), q_away, p)
+    assert http_error(info.value) == (409, "board_not_measured")
+    assert "no board" in str(info.value)
+    assert service.get(f"/calibrations/{sid}").json()["pose_count"] == before

@@ -92,3 +92,40 @@ def test_405_names_the_methods_the_path_has(service):
     allowed = {m.strip() for m in r.headers["allow"].split(",")}
     assert {"GET", "POST"} <= allowed, f"Allow: {r.headers['allow']}"
     assert service.mode() == Mode.STANDBY.value
+
+
+def test_every_answer_has_a_typed_schema(doc):
+    """Every operation's success answer is a named model (or a typed list of them) in OpenAPI, so
+    clients see its shape; only 204s and the JPEG preview have no JSON body."""
+    untyped = []
+    for path, item in doc["paths"].items():
+        for method, op in item.items():
+            ok = {c: r for c, r in op["responses"].items() if c.startswith("2")}
+            for code, r in ok.items():
+                content = r.get("content", {})
+                if code == "204" or "image/jpeg" in content:
+                    continue
+                schema = content.get("application/json", {}).get("schema", {})
+                extra = schema.get("additionalProperties")
+                typed_map = schema.get("type") == "object" and isinstance(extra, dict) and "type" in extra
+                named = "$ref" in schema or "$ref" in schema.get("items", {}) or typed_map
+                if not named:
+                    untyped.append(f"{method.upper()} {path} {code}: {schema}")
+    assert not untyped, "answers without a typed model:\n" + "\n".join(untyped)
+
+
+def test_every_error_class_has_one_status_and_code():
+    """The one table (app/errors.py): every error class the service raises is in it, every code
+    is distinct, and a class not in the table answers as its nearest listed ancestor."""
+    from app import errors
+    from calib_core.errors import HybridCalError
+    from calib_core.vision.measure import MeasurementError
+
+    service_errors = {c for c in vars(errors).values() if isinstance(c, type) and issubclass(c, errors.ServiceError)}
+    assert service_errors - {errors.ServiceError} <= set(errors.ERROR_TABLE)
+    codes = [code for _, code in errors.ERROR_TABLE.values()]
+    assert len(codes) == len(set(codes)), codes
+    assert all(400 <= status < 500 for status, _ in errors.ERROR_TABLE.values())
+    assert errors.http_error(MeasurementError("x", "not_found")) == (422, "invalid_input")  # an InputError
+    assert errors.http_error(HybridCalError("x")) == (422, "calibration_error")
+    assert errors.http_error(ValueError("a bug")) is None  # not ours: a 500, never a silent 4xx
