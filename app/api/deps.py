@@ -54,6 +54,8 @@ def require(action: str):
     return dep
 
 
+# The services below are attribute lookups: ``async`` so that FastAPI calls them on the event loop
+# (it runs a plain ``def`` dependency in its thread pool: a hop per request, ~0.5 ms under load).
 CanRead = Annotated[Principal, Depends(require("read"))]
 CanEstop = Annotated[Principal, Depends(require("estop"))]
 CanCalibrate = Annotated[Principal, Depends(require("calibrate"))]
@@ -65,35 +67,35 @@ CanEditRegions = Annotated[Principal, Depends(require("regions"))]
 CanView = Annotated[Principal, Depends(require("view"))]
 
 
-def _runtime(request: Request) -> Runtime:
+async def _runtime(request: Request) -> Runtime:
     return request.app.state.runtime
 
 
-def _sessions(request: Request) -> SessionService:
+async def _sessions(request: Request) -> SessionService:
     return request.app.state.sessions
 
 
-def _capture(request: Request) -> CaptureService:
+async def _capture(request: Request) -> CaptureService:
     return request.app.state.capture
 
 
-def _regions(request: Request) -> RegionService:
+async def _regions(request: Request) -> RegionService:
     return request.app.state.regions
 
 
-def _audit(request: Request) -> AuditStore:
+async def _audit(request: Request) -> AuditStore:
     return request.app.state.audit
 
 
-def _hub(request: Request) -> EventHub:
+async def _hub(request: Request) -> EventHub:
     return request.app.state.hub
 
 
-def _settings(request: Request) -> Settings:
+async def _settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def _viewer(request: Request) -> Viewer | None:
+async def _viewer(request: Request) -> Viewer | None:
     return request.app.state.viewer
 
 
