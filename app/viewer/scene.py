@@ -476,8 +476,10 @@ class Viewer:
         if refresh:
             last["p"], last["nearest"], last["shown"] = p, key, True
             ops.append(partial(_assign, h.tool, position=p * MM, visible=True))
-            found = nearest_region(regions, p)  # the region the supervisor's clearance names
-            if found is not None and found[0].name == name:
+            # The region the supervisor's clearance names (names need not be unique: the nearest of
+            # those); only those are measured again, not every region (100 meshes: ~30 ms a frame).
+            found = nearest_region([r for r in regions if r.name == name], p)
+            if found is not None:
                 seg = np.array([[p, found[0].nearest_point(p)]]) * MM
                 ops.append(partial(_assign, h.clearance, points=seg, visible=True))
                 ops.append(partial(_assign, h.clearance_label, position=seg[0].mean(axis=0), visible=True))
