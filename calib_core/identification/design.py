@@ -21,29 +21,28 @@ from ..robot import HybridRobot
 from ..se3 import Array
 from ..simulate import ray_covariance
 
-_EPS = (1e-3, 1e-6)  # finite-difference steps: mm for the translation part, rad for the rotation
-
 
 def point_jacobians(robot: HybridRobot, q_serial: Array, q_parallel: Array, T_a: Array, T_b: Array) -> Array:
-    """∂(pattern points in the camera frame)/∂(δ_a, δ_b), (P, 3N, 12), by central differences.
+    """∂(pattern points in the camera frame)/∂(δ_a, δ_b), (P, 3N, 12), analytic.
 
-    ``q_serial`` (P, n), ``q_parallel`` (P, 3). Left perturbations: ``T_a ← exp(δ_a) T_a``,
-    ``T_b ← exp(δ_b) T_b``, twist order (v, w).
+    ``q_serial`` (P, n), ``q_parallel`` (P, 3). Left perturbations ``T_a ← exp(δ_a^) T_a``,
+    ``T_b ← exp(δ_b^) T_b``, twist order (v, w). A corner ``y = T_a G T_b z`` (``z`` the corner
+    in the parallel base frame, ``G = F_serial(q)``) moves by ``v_a + w_a × y`` under ``δ_a`` and
+    by ``R_aG (v_b + w_b × T_b z)`` under ``δ_b``. (Central differences did the same with 24
+    forward evaluations: ~60 % of a capture plan's time over 400 candidates.)
     """
-    P = len(q_serial)
-    N = len(robot.pattern)
-    J = np.empty((P, 3 * N, 12))
-    for k in range(12):
-        step = _EPS[0] if k % 6 < 3 else _EPS[1]
-        d = np.zeros(6)
-        d[k % 6] = step
-        pts = []
-        for sign in (1.0, -1.0):
-            E = se3.exp_se3(sign * d)
-            Ta, Tb = (E @ T_a, T_b) if k < 6 else (T_a, E @ T_b)
-            pts.append(robot.pattern_in_camera(robot.forward(q_serial, q_parallel, Ta, Tb)).reshape(P, -1))
-        J[:, :, k] = (pts[0] - pts[1]) / (2 * step)
-    return J
+    q_serial, q_parallel = np.atleast_2d(q_serial), np.atleast_2d(q_parallel)
+    A = T_a @ robot.serial.forward_kinematics(q_serial)  # (P, 4, 4) T_camera_flange
+    flange = robot.pattern_in_camera(T_b @ robot.parallel.forward_kinematics(q_parallel))  # (P, N, 3)
+    y = np.einsum("pij,pnj->pni", A[:, :3, :3], flange) + A[:, None, :3, 3]  # (P, N, 3)
+    P, N = y.shape[:2]
+    R = A[:, None, :3, :3]  # (P, 1, 3, 3)
+    J = np.empty((P, N, 3, 12))
+    J[..., 0:3] = np.eye(3)
+    J[..., 3:6] = -se3.hat(y.reshape(-1, 3)).reshape(P, N, 3, 3)
+    J[..., 6:9] = R
+    J[..., 9:12] = -R @ se3.hat(flange.reshape(-1, 3)).reshape(P, N, 3, 3)
+    return J.reshape(P, 3 * N, 12)
 
 
 def pose_information(

@@ -22,6 +22,35 @@ from ..se3 import Array
 _KEYS = ("image_width", "image_height", "M1", "D1", "M2", "D2", "R", "T")
 
 
+def project_distorted(points: Array, M: Array, D: Array) -> Array:
+    """Distorted pixels (N, 2) of points (N, 3) in one camera's frame: ``cv2.projectPoints``'s model.
+
+    OpenCV's distortion model with 4, 5, 8 or 12 coefficients (k1 k2 p1 p2 [k3 [k4 k5 k6 [s1..s4]]]),
+    ``fx``, ``fy``, ``cx``, ``cy`` of ``M`` (like OpenCV, no skew), and ``1/Z`` taken as 1 at Z = 0.
+    In numpy because the Python binding of ``projectPoints`` always computes its (2N × 15)
+    Jacobian too: ~0.5 µs a point, 3/4 of a capture plan's time over 400 candidate poses; this
+    is ~6× faster and agrees to ~1e-9 px (tests/calib_core/vision/test_camera.py). The tilted
+    model (14 coefficients) goes to OpenCV.
+    """
+    D = np.asarray(D, dtype=float).ravel()
+    if len(D) not in (4, 5, 8, 12):
+        px, _ = cv2.projectPoints(points, np.zeros(3), np.zeros(3), M, D)
+        return px.reshape(-1, 2)
+    k = np.zeros(12)
+    k[: len(D)] = D
+    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = k
+    Z = points[:, 2]
+    inv_z = np.divide(1.0, Z, out=np.ones_like(Z), where=Z != 0)
+    x, y = points[:, 0] * inv_z, points[:, 1] * inv_z
+    r2 = x * x + y * y
+    r4, r6 = r2 * r2, r2 * r2 * r2
+    radial = (1 + k1 * r2 + k2 * r4 + k3 * r6) / (1 + k4 * r2 + k5 * r4 + k6 * r6)
+    xy2 = 2 * x * y
+    xd = x * radial + p1 * xy2 + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r4
+    yd = y * radial + p1 * (r2 + 2 * y * y) + p2 * xy2 + s3 * r2 + s4 * r4
+    return np.stack([M[0, 0] * xd + M[0, 2], M[1, 1] * yd + M[1, 2]], axis=1)
+
+
 @dataclass(frozen=True)
 class StereoCamera:
     """A calibrated stereo pair. ``M*`` (3, 3) intrinsics, ``D*`` (k,) OpenCV distortion."""
@@ -165,11 +194,6 @@ class StereoCamera:
         T.setflags(write=False)
         return T
 
-    @cached_property
-    def _rvec(self) -> Array:
-        """``R`` as a rotation vector (3, 1), for ``cv2.projectPoints`` (computed once)."""
-        return cv2.Rodrigues(self.R)[0]
-
     def to_right(self, points_camera: ArrayLike) -> Array:
         """Points (N, 3) from the camera (left) frame into the right camera's frame."""
         return np.asarray(points_camera, dtype=float) @ self.R.T + self.T
@@ -181,10 +205,7 @@ class StereoCamera:
         """
         X = np.asarray(points_camera, dtype=float).reshape(-1, 3)
         if distort:
-            zero = np.zeros(3)
-            left, _ = cv2.projectPoints(X, zero, zero, self.M1, self.D1)
-            right, _ = cv2.projectPoints(X, self._rvec, self.T, self.M2, self.D2)
-            return left.reshape(-1, 2), right.reshape(-1, 2)
+            return project_distorted(X, self.M1, self.D1), project_distorted(self.to_right(X), self.M2, self.D2)
         P1, P2 = self.projection_matrices
         Xh = np.hstack([X, np.ones((len(X), 1))])
         a, b = Xh @ P1.T, Xh @ P2.T

@@ -158,3 +158,25 @@ def test_whitening_matrices_invert_the_covariance(noisy_problem, noise_kind):
     # W Σ Wᵀ = I ⇔ WᵀW = Σ⁻¹; entries O(1), rounding ~1e-15 · cond(Σ) ≈ 1e-14.
     np.testing.assert_allclose(W @ cov @ np.swapaxes(W, 1, 2), np.broadcast_to(np.eye(3), cov.shape), atol=1e-9)
     np.testing.assert_allclose(WtW, np.linalg.inv(cov), rtol=1e-9, atol=1e-9 * np.abs(np.linalg.inv(cov)).max())
+
+
+def test_design_point_jacobians_match_finite_differences(robot, raw_robot):
+    """``design.point_jacobians`` (the D-optimal capture planner's) against central differences of
+    the forward model under left perturbations, far from identity (random T_a, T_b) and at many poses."""
+    from calib_core.identification.design import point_jacobians
+
+    data = simulate(robot, raw_robot, SimulationConfig(seed=23, n_poses=8))
+    ms = parse_measurements(data.measurements)
+    q = np.stack([p.q_serial for p in ms.poses])
+    p = np.stack([p.q_parallel for p in ms.poses])
+    rng = np.random.default_rng(5)
+    T_a = se3.exp_se3(np.r_[rng.normal(0, 300, 3), rng.normal(0, 1.0, 3)])
+    T_b = se3.exp_se3(np.r_[rng.normal(0, 50, 3), rng.normal(0, 1.0, 3)])
+
+    def points(delta: np.ndarray) -> np.ndarray:
+        Ta, Tb = se3.exp_se3(delta[:6]) @ T_a, se3.exp_se3(delta[6:]) @ T_b
+        return robot.pattern_in_camera(robot.forward(q, p, Ta, Tb)).reshape(-1)
+
+    steps = np.r_[np.full(3, 1e-3), np.full(3, 1e-6), np.full(3, 1e-3), np.full(3, 1e-6)]
+    expected = _fd_columns(points, np.zeros(12), steps)
+    _assert_columns_close(point_jacobians(robot, q, p, T_a, T_b).reshape(-1, 12), expected)

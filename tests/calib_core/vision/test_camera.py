@@ -253,3 +253,20 @@ def test_undistort_image_matches_the_pinhole_projection(stereo):
     det = detect_board(stereo.undistort_image(left, "left"), ROWS, COLS)
     assert det.ok, det.reason
     assert np.linalg.norm(det.corners - ideal, axis=1).max() < 0.3
+
+
+@pytest.mark.parametrize("n_coefficients", [4, 5, 8, 12, 14])
+def test_project_distorted_is_opencvs_model(n_coefficients):
+    """The numpy projection the planner and the renderer use equals ``cv2.projectPoints`` for every
+    distortion length OpenCV accepts (strong coefficients, points far off axis, a point at Z = 0
+    and points behind the camera, where OpenCV's formula still gives a number)."""
+    from calib_core.vision.camera import project_distorted
+
+    rng = np.random.default_rng(n_coefficients)
+    M = np.array([[1400.0, 0.0, 655.0], [0.0, 1390.0, 470.0], [0.0, 0.0, 1.0]])
+    D = rng.normal(0, [0.3, 0.2, 0.01, 0.01, 0.1, 0.3, 0.2, 0.1, 0.01, 0.01, 0.01, 0.01, 0.02, 0.02])[:n_coefficients]
+    X = np.column_stack([rng.uniform(-600, 600, 500), rng.uniform(-500, 500, 500), rng.uniform(300, 2000, 500)])
+    X[:5, 2] *= -1
+    X[5, 2] = 0.0
+    expected, _ = cv2.projectPoints(X, np.zeros(3), np.zeros(3), M, D)
+    np.testing.assert_allclose(project_distorted(X, M, D), expected.reshape(-1, 2), rtol=1e-12, atol=1e-8)
