@@ -7,27 +7,21 @@ geometric tests in test_render.py check), with fresh noise in every frame.
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 import pytest
 
 from calib_core.vision.render import LiveRenderer, board_texture, render_view
 
+from .vision_support import rotvec_pose
+
 ROWS, COLS, SQUARE = 6, 9, 10.0
 
 
-def _pose(z, rx=0.0, ry=0.0, x=0.0, y=0.0, rz=0.0) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = cv2.Rodrigues(np.array([rx, ry, rz], float))[0]
-    T[:3, 3] = [x, y, z]
-    return T
-
-
 POSES = [
-    _pose(750, x=100),
-    _pose(1200, 0, np.radians(-40), 40, 40, 0.3),
-    _pose(800, np.radians(-30), np.radians(10), 100, -60, 2.5),
-    _pose(600, np.radians(20), 0, 187, 140, 0.4),  # cut off by the image corner: the window is clipped
+    rotvec_pose(750, x=100),
+    rotvec_pose(1200, 0, np.radians(-40), 40, 40, 0.3),
+    rotvec_pose(800, np.radians(-30), np.radians(10), 100, -60, 2.5),
+    rotvec_pose(600, np.radians(20), 0, 187, 140, 0.4),  # cut off by the image corner: the window is clipped
 ]
 
 
@@ -56,5 +50,5 @@ def test_standing_still_draws_fresh_noise(stereo):
     assert 2.0 * np.sqrt(2) * 0.9 < diff.std() < 2.0 * np.sqrt(2) * 1.1
     fresh = LiveRenderer(stereo, ROWS, COLS, SQUARE, seed=4).render(T, "left")
     assert abs(second[win].astype(float).mean() - fresh[win].astype(float).mean()) < 0.5
-    moved = live.render(_pose(750, x=101), "left")  # a new pose is rendered anew
+    moved = live.render(rotvec_pose(750, x=101), "left")  # a new pose is rendered anew
     assert np.abs(moved[win].astype(float) - second[win].astype(float)).mean() > 2.0

@@ -24,6 +24,8 @@ from calib_core.vision.camera import StereoCamera, default_stereo_camera
 from calib_core.vision.render import board_texture, normalized_grid, render_pair, render_view
 from calib_core.workspace import ViewLimits, visible
 
+from .vision_support import rotvec_pose
+
 ROWS, COLS, SQUARE = 6, 9, 10.0  # the shipped robot's board: 7 × 10 squares
 PATTERN = pattern_grid(ROWS, COLS, SQUARE)
 NOISELESS = {"noise_sigma": 0.0, "blur_sigma_px": 0.3}
@@ -34,26 +36,18 @@ def camera() -> StereoCamera:
     return default_stereo_camera()
 
 
-def _pose(z, rx=0.0, ry=0.0, x=0.0, y=0.0, rz=0.0) -> np.ndarray:
-    """``T_camera_platform``: rotation vector (rx, ry, rz) rad, translation (x, y, z) mm."""
-    T = np.eye(4)
-    T[:3, :3] = cv2.Rodrigues(np.array([rx, ry, rz], float))[0]
-    T[:3, 3] = [x, y, z]
-    return T
-
-
 # Board 700–1200 mm deep, tilted up to 40°, spun about its normal; every corner ≥ 40 px inside
 # both images (a detector needs room around a corner: closer to the border it, not the
 # renderer, loses accuracy), as test_poses_are_well_inside_both_images checks.
 POSES = [
-    _pose(750, x=100),
-    _pose(900, np.radians(40), 0, 100, -20),
-    _pose(1200, 0, np.radians(-40), 40, 40, 0.3),
-    _pose(1000, np.radians(25), np.radians(25), 120, 50, 1.0),
-    _pose(800, np.radians(-30), np.radians(10), 100, -60, 2.5),
-    _pose(1100, np.radians(35), np.radians(-15), 60, 30, -0.7),
-    _pose(700, np.radians(-10), np.radians(38), 110, -10, 0.9),
-    _pose(950, 0, np.radians(40), 80, 0, 0.2),
+    rotvec_pose(750, x=100),
+    rotvec_pose(900, np.radians(40), 0, 100, -20),
+    rotvec_pose(1200, 0, np.radians(-40), 40, 40, 0.3),
+    rotvec_pose(1000, np.radians(25), np.radians(25), 120, 50, 1.0),
+    rotvec_pose(800, np.radians(-30), np.radians(10), 100, -60, 2.5),
+    rotvec_pose(1100, np.radians(35), np.radians(-15), 60, 30, -0.7),
+    rotvec_pose(700, np.radians(-10), np.radians(38), 110, -10, 0.9),
+    rotvec_pose(950, 0, np.radians(40), 80, 0, 0.2),
 ]
 
 
@@ -170,7 +164,7 @@ def test_texture_colours_and_area(camera):
 
 def test_rendered_colours_follow_the_pattern_convention(camera):
     """In a frontal view the pixel at square (0, 0)'s centre is dark, at square (6, 9)'s bright."""
-    T = _pose(800, x=60)
+    T = rotvec_pose(800, x=60)
     left, right = render_pair(camera, T, ROWS, COLS, SQUARE, rng=np.random.default_rng(0))
     centres = np.array([[-COLS / 2 * SQUARE, -ROWS / 2 * SQUARE, 0], [COLS / 2 * SQUARE, ROWS / 2 * SQUARE, 0]])
     for image, px in zip((left, right), camera.project(centres @ T[:3, :3].T + T[:3, 3]), strict=True):
@@ -185,8 +179,8 @@ def test_back_of_the_board_is_not_a_chessboard(camera):
     Control: the same board position seen from the front is found by both detectors, so the
     failure is the rendering's, not the detector's.
     """
-    front = _pose(800, x=60)
-    back = front @ _pose(0.0, rx=np.pi)  # half turn about the board's x axis: z flips
+    front = rotvec_pose(800, x=60)
+    back = front @ rotvec_pose(0.0, rx=np.pi)  # half turn about the board's x axis: z flips
     left_px, _ = _truth(camera, front)
     x0, y0 = np.floor(left_px.min(0)).astype(int) - 60
     x1, y1 = np.ceil(left_px.max(0)).astype(int) + 60
@@ -205,8 +199,8 @@ def test_board_behind_the_camera_leaves_the_background(camera):
     """A board behind the camera must not appear (mirrored) in the image."""
     opts = {"noise_sigma": 0.0, "blur_sigma_px": 0.0}
     tex = board_texture(ROWS, COLS, SQUARE)
-    behind = render_view(camera, "left", _pose(-800.0), tex, **opts)
-    nothing = render_view(camera, "left", _pose(800.0, x=5000.0), tex, **opts)  # far outside the view
+    behind = render_view(camera, "left", rotvec_pose(-800.0), tex, **opts)
+    nothing = render_view(camera, "left", rotvec_pose(800.0, x=5000.0), tex, **opts)  # far outside the view
     assert np.array_equal(behind, nothing)
     assert 30 < nothing.mean() < 150 and nothing.std() > 3  # a non-uniform, not black background
 
@@ -215,14 +209,14 @@ def test_board_behind_the_camera_leaves_the_background(camera):
 def test_visible_requires_the_corners_inside_both_images(robot, camera):
     """With ``stereo`` set, a pose inside the angular field of view but off the images is refused."""
     cfg = ViewLimits(stereo=camera)
-    T = np.stack([_pose(1000.0), _pose(1000.0, x=420.0)])  # x/z = 0.42 < 0.5, but u ≈ 1400 px
+    T = np.stack([rotvec_pose(1000.0), rotvec_pose(1000.0, x=420.0)])  # x/z = 0.42 < 0.5, but u ≈ 1400 px
     assert visible(robot, T, ViewLimits()).tolist() == [True, True]
     assert visible(robot, T, cfg).tolist() == [True, False]
     # and the margin counts: a corner 10 px inside the left image is refused with 20 px margin
     xs = robot.pattern[:, 0].max()
     x = (camera.width - 1 - 10 - camera.M1[0, 2]) / camera.M1[0, 0] * 1000.0 - xs
-    assert not visible(robot, _pose(1000.0, x=x)[None], cfg)[0]
-    assert visible(robot, _pose(1000.0, x=x)[None], ViewLimits(stereo=camera, image_margin_px=5.0))[0]
+    assert not visible(robot, rotvec_pose(1000.0, x=x)[None], cfg)[0]
+    assert visible(robot, rotvec_pose(1000.0, x=x)[None], ViewLimits(stereo=camera, image_margin_px=5.0))[0]
 
 
 _SCRIPT = Path(sys.executable).with_name("hybridcal")

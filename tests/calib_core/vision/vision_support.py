@@ -29,6 +29,14 @@ HYBRIDCAL = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "cali
 ENV = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}
 
 
+def rotvec_pose(z, rx=0.0, ry=0.0, x=0.0, y=0.0, rz=0.0) -> np.ndarray:
+    """``T_camera_platform``: rotation vector (rx, ry, rz) rad, translation (x, y, z) mm."""
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(np.array([rx, ry, rz], float))[0]
+    T[:3, 3] = [x, y, z]
+    return T
+
+
 def board_pose(x: float, y: float, z: float, *, spin: float = 0.0, tilt: float = 0.0, tilt_axis: float = 0.0):
     """``T_camera_pattern``: the board spun by ``spin`` about its normal, then tilted by ``tilt``
     about the in-plane axis at angle ``tilt_axis`` (rad), its origin at (x, y, z) mm."""
