@@ -21,7 +21,14 @@ import httpx
 
 _SCRIPT = Path(sys.executable).with_name("hybridcal")
 HYBRIDCAL = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "app.cli"]
-ENV = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}
+# No PYTHONWARNINGS (nor -W): with a warnings option CPython imports ``warnings`` while it
+# initialises, and a SIGINT that lands there is printed ("'import warnings' failed") and dropped:
+# the server then runs on as if never signalled (a CI run under load hit that window once).
+ENV = {
+    **{k: v for k, v in os.environ.items() if k != "PYTHONWARNINGS"},
+    "OPENBLAS_NUM_THREADS": "1",
+    "OMP_NUM_THREADS": "1",
+}
 HOST = "127.0.0.1"
 START_TIMEOUT_S = 90.0  # imports, migrations, the tracking worker's first frame: ~5 s idle
 
