@@ -8,6 +8,7 @@ module does not need a schema library (the core depends on numpy/scipy/opencv on
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -30,20 +31,31 @@ MEASUREMENTS_FORMAT = "hybrid-calibration-measurements/1"
 RESULT_FORMAT = "hybrid-calibration-result/1"
 TRUTH_FORMAT = "hybrid-calibration-truth/1"
 MIN_POSES = 3
+FLANGE_RIGID_TOLERANCE = 1e-4
+"""Largest accepted ``|RᵀR − I|`` entry, ``|det R − 1|`` and bottom-row deviation of a reported
+``T_base_flange``: robot controllers print rotations to 5–6 decimals (or from float32
+quaternions), so 1e-4 accepts their rounding and still refuses anything that is not a rotation
+(a 0.01 % scale or shear is refused). Accepted matrices are projected onto SO(3)."""
 DEFAULT_ROBOT = "scorbot_er4u_triglide.json"
 """The robot description shipped in ``calib_core/data`` (see docs/robot.md for its sources)."""
 
 
 @dataclass(frozen=True)
 class Pose:
-    """One measured pose (contract §2): joint values and what the camera saw of the platform."""
+    """One measured pose (contract §2): joint values, or the flange pose the robot reports
+    (contract §8), and what the camera saw of the platform."""
 
-    q_serial: Array  # (n,) rad / mm
-    q_parallel: Array  # (3,) mm
+    q_serial: Array | None  # (n,) rad / mm; None for a flange pose
+    q_parallel: Array | None  # (3,) mm; None for a flange pose
     points_camera: Array | None = None  # (N, 3) mm, camera frame
     T_camera_platform: Array | None = None  # (4, 4)
     ordered: bool = True
     points_covariance: Array | None = None  # (N, 3, 3) mm², camera frame (optional)
+    T_base_flange: Array | None = None  # (4, 4) mm, flange in the robot's base frame (contract §8)
+
+    @property
+    def is_flange_pose(self) -> bool:
+        return self.T_base_flange is not None
 
 
 @dataclass(frozen=True)
@@ -169,6 +181,28 @@ def as_transform(value: Any, where: str) -> Array:
     return T
 
 
+def as_flange_transform(value: Any, where: str) -> Array:
+    """A robot-reported rigid 4×4 transform within :data:`FLANGE_RIGID_TOLERANCE`, projected
+    onto SO(3); else :class:`InputError` saying which property fails."""
+    T = as_array(value, (4, 4), where)
+    R, tol = T[:3, :3], FLANGE_RIGID_TOLERANCE
+    if np.max(np.abs(T[3] - [0, 0, 0, 1])) > tol:
+        raise InputError(f"{where}: not a rigid transform (the last row must be 0 0 0 1)")
+    det = float(np.linalg.det(R))
+    if det < 0:
+        raise InputError(f"{where}: not a rigid transform (the rotation has det {det:.4g}: a reflection)")
+    err = float(np.max(np.abs(R.T @ R - np.eye(3))))
+    if err > tol or abs(det - 1) > tol:
+        raise InputError(
+            f"{where}: not a rigid transform (rotation not orthonormal: |RᵀR − I| = {err:.2g}, det {det:.6g}; "
+            f"tolerance {tol:g})"
+        )
+    T = T.copy()
+    T[3] = [0, 0, 0, 1]
+    T[:3, :3] = se3.project_to_so3(R)
+    return T
+
+
 def _unit(value: Any, where: str) -> Array:
     v = as_array(value, (3,), where)
     n = np.linalg.norm(v)
@@ -179,8 +213,13 @@ def _unit(value: Any, where: str) -> Array:
 
 # ------------------------------------------------------------------------------ robot (§1)
 def parse_robot(obj: Any, where: str = "robot") -> HybridRobot:
-    """The contract's robot description (§1) as a :class:`HybridRobot`."""
+    """The contract's robot description (§1) as a :class:`HybridRobot`.
+
+    ``serial`` and ``parallel`` may be absent (contract §8: flange poses need only ``pattern``);
+    the robot then has ``serial = parallel = None`` and takes only flange poses."""
     _object(obj, where)
+    if "serial" not in obj or "parallel" not in obj:
+        return _pattern_only_robot(obj, where)
     serial_obj = _object(_get(obj, "serial", where), _join(where, "serial"))
     w = _join(where, "serial")
     joints_obj = _get(serial_obj, "joints", w)
@@ -269,15 +308,39 @@ def parse_robot(obj: Any, where: str = "robot") -> HybridRobot:
     return HybridRobot(serial, triglide, points, rows, cols, tool)
 
 
+def _pattern_only_robot(obj: dict, where: str) -> HybridRobot:
+    """A robot for flange poses (contract §8): its pattern (and what else is given) validated by
+    :func:`parse_robot` with the shipped arm standing in for a missing ``serial`` / ``parallel``,
+    then neither kept, so joint poses are refused (:func:`parse_pose`)."""
+    stand_in = default_robot_description()
+    full = {
+        **obj,
+        "serial": obj.get("serial", stand_in["serial"]),
+        "parallel": obj.get("parallel", stand_in["parallel"]),
+    }
+    return dataclasses.replace(parse_robot(full, where), serial=None, parallel=None)
+
+
 # ------------------------------------------------------------------------ measurements (§2)
 def parse_pose(p: Any, robot: HybridRobot, w: str = "pose", *, check_reach: bool = True) -> Pose:
     """One item of a measurement file's ``poses`` (contract §2), validated against ``robot``
-    (shapes, pattern size, covariances, joint limits, stroke, assembly); ``w`` names it in errors."""
-    n_serial = robot.serial.dof
+    (shapes, pattern size, covariances, joint limits, stroke, assembly); ``w`` names it in errors.
+    A pose with ``T_base_flange`` (contract §8) carries no joint values."""
     n_points = len(robot.pattern)
     _object(p, w)
-    qs = as_array(_get(p, "q_serial", w), (n_serial,), f"{w}.q_serial")
-    qp = as_array(_get(p, "q_parallel", w), (3,), f"{w}.q_parallel")
+    qs = qp = T_bf = None
+    if "T_base_flange" in p:
+        if "q_serial" in p or "q_parallel" in p:
+            raise InputError(f"{w}: give either 'T_base_flange' or 'q_serial'/'q_parallel', not both")
+        T_bf = as_flange_transform(p["T_base_flange"], f"{w}.T_base_flange")
+    elif robot.serial is None or robot.parallel is None:
+        raise InputError(
+            f"{w}: joint values need robot.serial and robot.parallel, and the robot description lacks "
+            "them: give each pose's measured flange pose as 'T_base_flange' instead, or describe the robot"
+        )
+    else:
+        qs = as_array(_get(p, "q_serial", w), (robot.serial.dof,), f"{w}.q_serial")
+        qp = as_array(_get(p, "q_parallel", w), (3,), f"{w}.q_parallel")
     ordered = p.get("ordered", True)
     if not isinstance(ordered, bool):
         raise InputError(f"{w}.ordered: expected true or false")
@@ -300,14 +363,26 @@ def parse_pose(p: Any, robot: HybridRobot, w: str = "pose", *, check_reach: bool
         T = as_transform(p["T_camera_platform"], f"{w}.T_camera_platform")
     else:
         raise InputError(f"{w}: needs 'points_camera' or 'T_camera_platform'")
-    if check_reach:
+    if check_reach and T_bf is None:
         robot.serial.check_limits(qs, label=f"{w}.q_serial")
         robot.parallel.check_stroke(qp, label=f"{w}.q_parallel")
         try:
             robot.parallel.platform_position(qp)
         except InputError as exc:
             raise type(exc)(f"{w}: {exc}") from None
-    return Pose(qs, qp, pts, T, ordered, cov)
+    return Pose(qs, qp, pts, T, ordered, cov, T_base_flange=T_bf)
+
+
+def check_pose_kinds(poses: list[Pose] | tuple[Pose, ...], where: str = "poses") -> None:
+    """Refuse a pose set mixing joint poses and flange poses (contract §8): the two have different
+    models (with and without the triglide), so ``T_b`` would mean two things."""
+    kinds = [p.is_flange_pose for p in poses]
+    if any(kinds) and not all(kinds):
+        first_joint, first_flange = kinds.index(False), kinds.index(True)
+        raise InputError(
+            f"{where}: mixes joint poses ({where}[{first_joint}] has q_serial/q_parallel) and flange poses "
+            f"({where}[{first_flange}] has T_base_flange): give every pose the same way"
+        )
 
 
 def parse_measurements(obj: Any, *, check_reach: bool = True) -> MeasurementSet:
@@ -344,6 +419,7 @@ def parse_measurements(obj: Any, *, check_reach: bool = True) -> MeasurementSet:
     if len(poses_obj) < MIN_POSES:
         raise InputError(f"poses: {len(poses_obj)} given, at least {MIN_POSES} are needed")
     poses = [parse_pose(p, robot, f"poses[{i}]", check_reach=check_reach) for i, p in enumerate(poses_obj)]
+    check_pose_kinds(poses)
     return MeasurementSet(robot, tuple(poses), nominal, noise, raw_robot=robot_obj)
 
 

@@ -19,10 +19,13 @@ from .triglide import Triglide
 
 @dataclass(frozen=True)
 class HybridRobot:
-    """Serial arm + triglide + the chessboard's inner corners ``pattern`` (N, 3), platform frame."""
+    """Serial arm + triglide + the chessboard's inner corners ``pattern`` (N, 3), platform frame.
 
-    serial: SerialArm
-    parallel: Triglide
+    ``serial`` and ``parallel`` are None for a robot known only by the flange poses its controller
+    reports (contract §8): ``T_camera_platform = T_a · T_base_flange · T_b``."""
+
+    serial: SerialArm | None
+    parallel: Triglide | None
     pattern: Array
     pattern_rows: int | None = None
     pattern_cols: int | None = None

@@ -105,6 +105,21 @@ class Problem:
         return self.T_measured @ se3.translation(-self.P_platform)
 
 
+def flange_and_platform(ms: MeasurementSet) -> tuple[Array, Array]:
+    """``G_i`` (P, 4, 4) and the platform origins ``P_i`` (P, 3) of the poses.
+
+    Joint poses: the serial arm's forward kinematics and the triglide's. Flange poses (contract
+    §8): ``G_i = T_base_flange,i`` as the robot reports it, and no triglide (``P_i = 0``), so the
+    model is ``T_a · T_base_flange · T_b``.
+    """
+    if ms.poses and ms.poses[0].is_flange_pose:
+        G = np.stack([p.T_base_flange for p in ms.poses])
+        return G, np.zeros((len(G), 3))
+    q_s = np.stack([p.q_serial for p in ms.poses])
+    q_p = np.stack([p.q_parallel for p in ms.poses])
+    return ms.robot.serial.forward_kinematics(q_s), ms.robot.parallel.platform_position(q_p)
+
+
 def build_problem(ms: MeasurementSet, *, prior: tuple[Array, Array] | None = None) -> Problem:
     """Evaluate kinematics, fit the measured platform poses and flatten the observations.
 
@@ -113,10 +128,7 @@ def build_problem(ms: MeasurementSet, *, prior: tuple[Array, Array] | None = Non
     them undeterminable without such a prediction, so at least one of those must exist.
     """
     robot = ms.robot
-    q_s = np.stack([p.q_serial for p in ms.poses])
-    q_p = np.stack([p.q_parallel for p in ms.poses])
-    G = robot.serial.forward_kinematics(q_s)
-    P_platform = robot.parallel.platform_position(q_p)
+    G, P_platform = flange_and_platform(ms)
     X = robot.pattern
     n = len(ms.poses)
 
