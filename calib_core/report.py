@@ -34,6 +34,13 @@ def format_report(cal: IdentificationResult, nominal: tuple[np.ndarray, np.ndarr
         )
     elif noise.get("source") == "covariances":
         lines.append("  noise: per-point covariances from the measurement file")
+    if "robot_translation_mm" in noise:
+        share = noise["residual_share"]
+        lines.append(
+            f"  robot's reported flange poses (estimated): σ {noise['robot_translation_mm']:.4f} mm, "
+            f"{np.rad2deg(noise['robot_rotation_rad']):.4f}° per axis; of the corner residual "
+            f"{100 * share['robot']:.0f} % is the robot's, {100 * share['camera']:.0f} % the camera's"
+        )
     lines += [
         "",
         "Parameters (twist coordinates, as the seed's Table 1):",

@@ -28,6 +28,7 @@ from .metrics import pose_errors, summarise
 from .paper import error_twists, fit_paper
 from .points_ml import ROBUST_LOSSES, Noise, fit_points_ml, point_residuals, pose_scores
 from .problem import Problem, build_problem, check_motion
+from .robot_noise import ROBOT_NOISE_MODES, fit_with_robot_noise
 
 METHODS = ("points-ml", "paper")
 INITS = ("best", "nominal", "closed-form")
@@ -192,6 +193,26 @@ def _check_fit_explains_data(prob: Problem, T_a: Array, T_b: Array) -> None:
         )
 
 
+def _use_robot_noise(ms: MeasurementSet, prob: Problem, mode: str, robust: str | None) -> bool:
+    """Whether points-ml takes the robot's pose error as a noise term (:mod:`.robot_noise`)."""
+    flange = bool(ms.poses) and ms.poses[0].is_flange_pose
+    if mode == "off" or (mode == "auto" and not flange):
+        return False
+    reason = None
+    if prob.virtual.any():
+        reason = (
+            "poses given as T_camera_platform carry no corners, so the camera's and the robot's errors "
+            "cannot be told apart"
+        )
+    elif robust is not None:
+        reason = "a robust loss is not combined with it"
+    if reason is None:
+        return True
+    if mode == "on":
+        raise InputError(f"the robot-noise term cannot be used here: {reason} (use robot noise 'off')")
+    return False
+
+
 def _start_cost(method: str, prob: Problem, T_a: Array, T_b: Array) -> float:
     if method == "paper":
         return float(np.sum(error_twists(prob, se3.log_se3(T_a), se3.log_se3(T_b)) ** 2))
@@ -204,6 +225,7 @@ def calibrate(
     method: str = "points-ml",
     init: str = "best",
     robust: str | None = None,
+    robot_noise: str = "auto",
     on_iteration: Callable[[dict], None] | None = None,
 ) -> IdentificationResult:
     """Identify ``T_a`` (serial base in camera) and ``T_b`` (parallel base on flange).
@@ -212,6 +234,10 @@ def calibrate(
     that do not determine the parameters (with the missing motion named), and
     :class:`ConvergenceError` if the solver fails. ``on_iteration`` receives each LM step
     (``{"iteration", "cost", "damping"}``, iteration 0 the start) as it is taken.
+
+    ``robot_noise`` (points-ml): estimate the robot's own pose error as a noise term
+    (:mod:`.robot_noise`) — ``auto`` for flange poses (contract §8), ``on`` for joint poses too,
+    ``off`` never.
     """
     if method not in METHODS:
         raise InputError(f"unknown method {method!r}: choose one of {', '.join(METHODS)}")
@@ -221,6 +247,8 @@ def calibrate(
         raise InputError(f"unknown robust loss {robust!r}: choose one of {', '.join(ROBUST_LOSSES)}")
     if robust is not None and method != "points-ml":
         raise InputError("a robust loss applies to the points-ml method only")
+    if robot_noise not in ROBOT_NOISE_MODES:
+        raise InputError(f"unknown robot noise mode {robot_noise!r}: choose one of {', '.join(ROBOT_NOISE_MODES)}")
     if init == "nominal" and ms.nominal is None:
         raise InputError("init 'nominal' needs a nominal T_a, T_b in the measurement file")
 
@@ -243,7 +271,18 @@ def calibrate(
         prob = build_problem(ms, prior=(T_a0, T_b0))
 
     file_noise = None if ms.noise is None else Noise(ms.noise.lateral_mm, ms.noise.depth_mm, "file")
-    if method == "points-ml":
+    robot_fit = None
+    if method == "points-ml" and _use_robot_noise(ms, prob, robot_noise, robust):
+        camera_fit = fit_points_ml(prob, T_a0, T_b0, noise=file_noise)
+        robot_fit = fit_with_robot_noise(prob, camera_fit, on_iteration=on_iteration)
+        fit = robot_fit.fit
+        JtJ = fit.normal_matrix
+        sv = _equilibrated_singular_values(JtJ)
+        _check_rank(sv)
+        cov_xi = _xi_covariance(fit.T_a, fit.T_b, np.linalg.inv(JtJ))
+        noise_json = robot_fit.noise_json()
+        T_a, T_b, iterations, converged, history = fit.T_a, fit.T_b, fit.iterations, fit.converged, fit.history
+    elif method == "points-ml":
         fit = fit_points_ml(prob, T_a0, T_b0, noise=file_noise, loss=robust, on_iteration=on_iteration)
         JtJ = fit.normal_matrix
         sv = _equilibrated_singular_values(JtJ)
@@ -277,7 +316,10 @@ def calibrate(
         T_a, T_b, iterations, converged = pfit.T_a, pfit.T_b, pfit.iterations, pfit.converged
         history = pfit.history
         noise_json = {"model": "pose-twist", "source": "estimated", "twist_covariance": S.tolist()}
-    _check_fit_explains_data(prob, T_a, T_b)
+    if robot_fit is None:
+        _check_fit_explains_data(prob, T_a, T_b)
+    else:
+        robot_fit.check_plausible()
     solve_seconds = time.perf_counter() - t0
 
     if not (np.all(np.isfinite(T_a)) and np.all(np.isfinite(T_b))):
@@ -290,7 +332,10 @@ def calibrate(
         before_source, T_a_bef, T_b_bef = init_name, T_a0, T_b0
     before = pose_errors(T_a_bef @ prob.G @ T_b_bef @ F_par, prob.T_measured)
     after = pose_errors(T_a @ prob.G @ T_b @ F_par, prob.T_measured)
-    outliers = _flag_outlier_poses(prob, T_a, T_b, file_noise)
+    if robot_fit is None:
+        outliers = _flag_outlier_poses(prob, T_a, T_b, file_noise)
+    else:
+        outliers = robot_fit.outlier_poses()
     return IdentificationResult(
         method=method,
         T_a=T_a,
