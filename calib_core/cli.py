@@ -29,7 +29,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     from .report import format_report
 
     ms = load_measurements(args.measurements)
-    cal = calibrate(ms, method=args.method, init=args.init, robust=args.robust)
+    cal = calibrate(ms, method=args.method, init=args.init, robust=args.robust, robot_noise=args.robot_noise)
     result = cal.to_json()
     report = format_report(cal, ms.nominal)
     # The report file first: if it cannot be written, no result is left behind either.
@@ -84,6 +84,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from .formats import default_robot_description, parse_robot, read_json, write_json_atomic
     from .simulate import SimulationConfig, simulate
 
+    if args.robot == GENERIC_ROBOT:
+        return _simulate_generic(args)
     images = _images_folder(args.images) if args.images else None
     if args.stereo and images is None:
         raise InputError("--stereo is the camera whose images are rendered: it needs --images DIR")
@@ -122,6 +124,47 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     xi_a = np.round(data.truth["xi_a"], 3).tolist()
     extra = f", {2 * cfg.n_poses} images in {images}" if images is not None else ""
     sys.stderr.write(f"wrote {args.output} ({cfg.n_poses} poses) and {truth_path} (true xi_a {xi_a}){extra}\n")
+    return 0
+
+
+GENERIC_ROBOT = "generic"
+"""``simulate --robot generic``: a generic 6-DOF arm that reports its flange poses (contract §8)."""
+
+
+def _simulate_generic(args: argparse.Namespace) -> int:
+    """``simulate --robot generic``: flange poses of a UR5-like arm, reported with the robot's noise."""
+    import numpy as np
+
+    from .formats import write_json_atomic
+    from .simulate import FlangeSimulationConfig, simulate_flange
+
+    if args.images or args.stereo or args.no_nominal or args.write_noise_model:
+        raise InputError(
+            "--robot generic writes flange poses only: --images, --stereo, --no-nominal and "
+            "--write-noise-model do not apply (its file has no nominal)"
+        )
+    if args.poses < 3:
+        raise InputError(f"--poses must be at least 3, got {args.poses}")
+    cfg = FlangeSimulationConfig(
+        n_poses=args.poses,
+        seed=args.seed,
+        lateral_mm=args.lateral_noise,
+        depth_mm=args.depth_noise,
+        robot_translation_mm=args.robot_translation_noise,
+        robot_rotation_rad=args.robot_rotation_noise,
+    )
+    truth_path = args.truth or str(Path(args.output).with_suffix("")) + ".truth.json"
+    for path in (Path(args.output), Path(truth_path)):
+        folder = path.parent if str(path.parent) else Path(".")
+        if not folder.is_dir():
+            raise InputError(f"{path}: cannot write, the folder {folder} does not exist")
+    data = simulate_flange(cfg)
+    write_json_atomic(args.output, data.measurements)
+    write_json_atomic(truth_path, data.truth)
+    xi_a = np.round(data.truth["xi_a"], 3).tolist()
+    sys.stderr.write(
+        f"wrote {args.output} ({cfg.n_poses} flange poses of a generic arm) and {truth_path} (true xi_a {xi_a})\n"
+    )
     return 0
 
 
@@ -242,6 +285,7 @@ def build_parser(extend=None) -> argparse.ArgumentParser:
     """The parser; ``extend(subparsers)`` adds commands (the service adds ``serve`` and ``token``)."""
     from .identification import INITS, METHODS
     from .identification.points_ml import ROBUST_LOSSES
+    from .identification.robot_noise import ROBOT_NOISE_MODES
 
     parser = _ArgumentParser(prog="hybridcal", description="Calibration of the hybrid surgical robot.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_ArgumentParser)
@@ -257,6 +301,12 @@ def build_parser(extend=None) -> argparse.ArgumentParser:
         help="starting point (default: the better of nominal and closed form)",
     )
     p.add_argument("--robust", choices=ROBUST_LOSSES, help="robust loss for points-ml")
+    p.add_argument(
+        "--robot-noise",
+        choices=ROBOT_NOISE_MODES,
+        default="auto",
+        help="estimate the robot's own pose error as a noise term (points-ml; auto: for flange poses)",
+    )
     p.add_argument("--report", help="write the human-readable report here instead of stderr")
     p.add_argument("-q", "--quiet", action="store_true", help="no report on stderr")
     p.set_defaults(func=_cmd_calibrate)
@@ -298,7 +348,23 @@ def build_parser(extend=None) -> argparse.ArgumentParser:
     p.add_argument("--lateral-noise", type=float, default=0.1, help="corner noise across the ray, mm")
     p.add_argument("--depth-noise", type=float, default=0.3, help="corner noise along the ray, mm")
     p.add_argument("--truth", help="truth file (default: OUTPUT with .truth.json)")
-    p.add_argument("--robot", help="robot description JSON (default: the shipped SCORBOT-ER 4u + triglide)")
+    p.add_argument(
+        "--robot",
+        help="robot description JSON (default: the shipped SCORBOT-ER 4u + triglide), or 'generic': a "
+        "UR5-like arm whose poses carry its reported flange pose (T_base_flange, contract §8)",
+    )
+    p.add_argument(
+        "--robot-translation-noise",
+        type=float,
+        default=0.5,
+        help="--robot generic: σ per axis of the reported flange position, mm (default 0.5)",
+    )
+    p.add_argument(
+        "--robot-rotation-noise",
+        type=float,
+        default=0.02 * 3.141592653589793 / 180,
+        help="--robot generic: σ per axis of the reported flange rotation, rad (default 0.000349 = 0.02°)",
+    )
     p.add_argument("--no-nominal", action="store_true", help="leave the nominal T_a, T_b out of the file")
     p.add_argument("--write-noise-model", action="store_true", help="put the true noise sigmas into the file")
     p.add_argument(

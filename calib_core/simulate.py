@@ -12,6 +12,10 @@ frontal view, as in the seed's Fig. 6 (where the errors of Eqs. 11–12 are smal
 Poses are drawn uniformly within the joint limits and the triglide's stroke and kept only when
 the whole chessboard is in the camera's view (:mod:`calib_core.workspace`). Corner noise is
 Gaussian with ``σ_lateral`` across and ``σ_depth`` along the viewing ray, as a stereo camera's is.
+
+:func:`simulate_flange` makes the data of another robot (contract §8): a generic UR5-like arm whose
+poses carry the flange pose it reports (``T_base_flange``, with the robot's own noise) instead of
+joint values, for a robot description that has only the pattern.
 """
 
 from __future__ import annotations
@@ -19,13 +23,14 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from . import se3
 from .errors import InputError
 from .formats import TRUTH_FORMAT, NoiseModel, measurements_to_json
-from .robot import HybridRobot
+from .robot import HybridRobot, pattern_grid
 from .se3 import Array
-from .workspace import ViewLimits, sample_poses
+from .workspace import ViewLimits, sample_poses, visible
 
 TABLE1_NOMINAL_XI_A = np.array([0.0, 0.0, 600.0, 0.0, 0.0, 0.0])
 TABLE1_NOMINAL_XI_B = np.array([0.0, 0.0, 10.0, 0.0, 0.0, 0.0])
@@ -109,3 +114,126 @@ def simulate(robot: HybridRobot, raw_robot: dict, cfg: SimulationConfig) -> Simu
         "T_camera_platform": T.tolist(),
     }
     return SimulatedData(meas, truth, q_s, q_p, T, pts)
+
+
+# --------------------------------------------------------------- a generic arm's flange poses
+GENERIC_ARM_DH = np.array(
+    [  # UR5-like standard Denavit–Hartenberg rows (d mm, a mm, α rad), θ = q
+        [89.159, 0.0, np.pi / 2],
+        [0.0, -425.0, 0.0],
+        [0.0, -392.25, 0.0],
+        [109.15, 0.0, np.pi / 2],
+        [94.65, 0.0, -np.pi / 2],
+        [82.3, 0.0, 0.0],
+    ]
+)
+"""The generic 6-DOF arm of :func:`simulate_flange`: only a source of plausible flange poses (the
+calibration never sees its kinematics, only the flange poses it reports; contract §8)."""
+GENERIC_ARM_HOME = np.array([0.0, -1.2, 1.4, -0.2, 1.57, 0.0])  # rad: the board shown to the camera
+GENERIC_ARM_SPREAD = np.array([0.35, 0.25, 0.3, 0.5, 0.5, 0.8])  # rad: ± around the home, uniform
+GENERIC_T_B_XI = np.array([12.0, -7.0, 65.0, 0.08, -0.05, 0.6])  # board on the flange, (v mm, w rad)
+GENERIC_CAMERA_XI = np.array([-30.0, 20.0, 800.0, 0.05, -0.08, 0.02])  # board at home, in the camera
+
+
+def generic_arm_forward(q: ArrayLike) -> Array:
+    """``T_base_flange`` (..., 4, 4) of the generic arm at joints ``q`` (..., 6) rad (standard DH)."""
+    q = np.asarray(q, float)
+    T = np.broadcast_to(np.eye(4), q.shape[:-1] + (4, 4)).copy()
+    for i, (d, a, alpha) in enumerate(GENERIC_ARM_DH):
+        c, s = np.cos(q[..., i]), np.sin(q[..., i])
+        ca, sa = np.cos(alpha), np.sin(alpha)
+        A = np.zeros(q.shape[:-1] + (4, 4))
+        A[..., 0, 0], A[..., 0, 1], A[..., 0, 2], A[..., 0, 3] = c, -s * ca, s * sa, a * c
+        A[..., 1, 0], A[..., 1, 1], A[..., 1, 2], A[..., 1, 3] = s, c * ca, -c * sa, a * s
+        A[..., 2, 1], A[..., 2, 2], A[..., 2, 3] = sa, ca, d
+        A[..., 3, 3] = 1.0
+        T = T @ A
+    return T
+
+
+@dataclass
+class FlangeSimulationConfig:
+    """A generic arm that reports its flange pose (contract §8), with known truth.
+
+    The reported flange pose is ``G_true · exp(−η^)``, ``η = (v, w)`` in the flange frame with
+    ``σ`` per axis ``robot_translation_mm`` and ``robot_rotation_rad`` (default 0.5 mm, 0.02°):
+    what :mod:`calib_core.identification.robot_noise` estimates. Camera noise as
+    :class:`SimulationConfig`'s."""
+
+    n_poses: int = 30
+    seed: int = 0
+    lateral_mm: float = 0.1
+    depth_mm: float = 0.3
+    robot_translation_mm: float = 0.5
+    robot_rotation_rad: float = float(np.deg2rad(0.02))
+    rows: int = 6
+    cols: int = 9
+    square_mm: float = 20.0
+    T_b: Array = field(default_factory=lambda: se3.exp_se3(GENERIC_T_B_XI))
+    view: ViewLimits = field(default_factory=ViewLimits)
+
+
+@dataclass
+class FlangeSimulatedData:
+    measurements: dict  # a measurement file with T_base_flange poses, JSON-ready
+    truth: dict
+    q: Array  # (P, 6) the arm's joints, rad
+    T_base_flange_true: Array  # (P, 4, 4)
+    T_base_flange_reported: Array  # (P, 4, 4), what the file holds
+    T_camera_platform: Array  # (P, 4, 4), true
+    T_a: Array
+    T_b: Array
+
+
+def simulate_flange(cfg: FlangeSimulationConfig) -> FlangeSimulatedData:
+    """Flange poses of the generic arm with the board in the camera's view, reported with the
+    robot's noise; corners with the camera's. The camera is placed so that it sees the board
+    frontally at the arm's home pose; poses are drawn uniformly within ± the spread around it."""
+    if cfg.n_poses < 1:
+        raise InputError(f"--poses must be at least 1, got {cfg.n_poses}")
+    if min(cfg.lateral_mm, cfg.depth_mm, cfg.robot_translation_mm, cfg.robot_rotation_rad) < 0:
+        raise InputError("noise sigmas must be non-negative")
+    rng = np.random.default_rng(cfg.seed)
+    raw_robot = {"pattern": {"rows": cfg.rows, "cols": cfg.cols, "square_mm": cfg.square_mm}}
+    pattern = pattern_grid(cfg.rows, cfg.cols, cfg.square_mm)
+    board = HybridRobot(None, None, pattern, cfg.rows, cfg.cols)
+    T_a = se3.exp_se3(GENERIC_CAMERA_XI) @ se3.inverse(generic_arm_forward(GENERIC_ARM_HOME) @ cfg.T_b)
+    qs, have = [], 0
+    for _ in range(200):
+        q = GENERIC_ARM_HOME + rng.uniform(-1, 1, size=(512, 6)) * GENERIC_ARM_SPREAD
+        ok = visible(board, T_a @ generic_arm_forward(q) @ cfg.T_b, cfg.view)
+        qs.append(q[ok])
+        have += int(ok.sum())
+        if have >= cfg.n_poses:
+            break
+    if have < cfg.n_poses:
+        raise InputError("could not find enough poses that show the chessboard to the camera")
+    q = np.concatenate(qs)[: cfg.n_poses]
+    G_true = generic_arm_forward(q)
+    T = T_a @ G_true @ cfg.T_b
+    pts = board.pattern_in_camera(T)
+    noisy = pts + ray_noise(pts, cfg.lateral_mm, cfg.depth_mm, rng)
+    eta = rng.normal(size=(len(q), 6)) * np.repeat([cfg.robot_translation_mm, cfg.robot_rotation_rad], 3)
+    G_reported = G_true @ se3.exp_se3(-eta)
+    poses = [{"T_base_flange": G.tolist(), "points_camera": c.tolist()} for G, c in zip(G_reported, noisy, strict=True)]
+    meas = measurements_to_json(raw_robot, poses)
+    truth = {
+        "format": TRUTH_FORMAT,
+        "T_a": T_a.tolist(),
+        "T_b": cfg.T_b.tolist(),
+        "xi_a": se3.log_se3(T_a).tolist(),
+        "xi_b": se3.log_se3(cfg.T_b).tolist(),
+        "noise": {
+            "lateral_mm": cfg.lateral_mm,
+            "depth_mm": cfg.depth_mm,
+            "model": "ray+robot",
+            "robot_translation_mm": cfg.robot_translation_mm,
+            "robot_rotation_rad": cfg.robot_rotation_rad,
+        },
+        "robot": "generic 6-DOF arm (UR5-like DH), flange poses reported with noise",
+        "seed": cfg.seed,
+        "q": q.tolist(),
+        "T_base_flange": G_true.tolist(),
+        "T_camera_platform": T.tolist(),
+    }
+    return FlangeSimulatedData(meas, truth, q, G_true, G_reported, T, T_a, cfg.T_b)
