@@ -46,15 +46,28 @@ class Images(Strict):
 
 
 class PoseIn(Strict):
-    """One item of the measurement file's ``poses`` (contract §2)."""
+    """One item of the measurement file's ``poses`` (contract §2): joint values ``q_serial`` and
+    ``q_parallel``, or the flange pose the robot reports, ``T_base_flange`` (contract §8)."""
 
-    q_serial: Annotated[list[Number], Field(min_length=1, max_length=MAX_JOINTS)]
-    q_parallel: Vec3
+    q_serial: Annotated[list[Number], Field(min_length=1, max_length=MAX_JOINTS)] | None = None
+    q_parallel: Vec3 | None = None
+    T_base_flange: Mat4 | None = None
     points_camera: Annotated[list[Vec3], Field(min_length=3, max_length=MAX_POINTS)] | None = None
     points_covariance: Annotated[list[Mat3], Field(max_length=MAX_POINTS)] | None = None
     T_camera_platform: Mat4 | None = None
     ordered: Annotated[bool, Field(strict=True)] = True
     images: Images | None = None
+
+    @model_validator(mode="after")
+    def _joints_or_flange_pose(self) -> PoseIn:
+        joints = self.q_serial is not None or self.q_parallel is not None
+        if self.T_base_flange is not None:
+            if joints:
+                raise ValueError("give either T_base_flange or q_serial/q_parallel, not both")
+        elif self.q_serial is None or self.q_parallel is None:
+            missing = "q_serial" if self.q_serial is None else "q_parallel"
+            raise ValueError(f"{missing} is missing: give q_serial and q_parallel, or the flange pose T_base_flange")
+        return self
 
 
 class PosePatch(Strict):
@@ -320,6 +333,7 @@ class PoseOut(Out):
     created_at: str
     q_serial: list[float] | None = None
     q_parallel: list[float] | None = None
+    T_base_flange: Matrix4 | None = None
     points_camera: list[list[float]] | None = None
     points_covariance: list[list[list[float]]] | None = None
     T_camera_platform: Matrix4 | None = None

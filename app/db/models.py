@@ -64,8 +64,9 @@ class PoseRow(Base):
     session_id: Mapped[str] = mapped_column(ForeignKey("calibration_sessions.id", ondelete="CASCADE"), index=True)
     index: Mapped[int] = mapped_column(Integer)  # 0, 1, … in capture order; never reused in a session
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
-    q_serial: Mapped[list] = mapped_column(JSON)
-    q_parallel: Mapped[list] = mapped_column(JSON)
+    q_serial: Mapped[list | None] = mapped_column(NullableJSON, nullable=True)  # None for a flange pose
+    q_parallel: Mapped[list | None] = mapped_column(NullableJSON, nullable=True)
+    T_base_flange: Mapped[list | None] = mapped_column(NullableJSON, nullable=True)  # contract §8
     points_camera: Mapped[list | None] = mapped_column(NullableJSON, nullable=True)
     points_covariance: Mapped[list | None] = mapped_column(NullableJSON, nullable=True)
     T_camera_platform: Mapped[list | None] = mapped_column(NullableJSON, nullable=True)

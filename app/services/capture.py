@@ -61,6 +61,7 @@ class CaptureService:
 
         async with self._lock:
             self.sessions.get(session_id)  # 404 before moving
+            self.sessions.require_kinematics(session_id, "a capture")  # 409 before moving
             if (q_serial is None) != (q_parallel is None):
                 raise InputError("give both q_serial and q_parallel, or neither (the suggested pose)")
             if q_serial is None:

@@ -11,7 +11,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from app.numbers import finite_or_none
-from calib_core.identification.design import condition_number, pose_information
+from calib_core.identification.design import condition_number, flange_pose_information, pose_information
 from calib_core.identification.uncertainty import point_uncertainty
 from calib_core.robot import HybridRobot
 
@@ -25,7 +25,10 @@ def corners_of(robot: HybridRobot, pose: dict, T_a: np.ndarray, T_b: np.ndarray)
     A pose given as ``T_camera_platform`` (no points) is measured as the board at that pose;
     unordered points (possibly fewer than the board's corners) are paired with the predicted
     corners by the optimal assignment."""
-    predicted = robot.pattern_in_camera(robot.forward(pose["q_serial"], pose["q_parallel"], T_a, T_b))
+    if pose.get("T_base_flange") is not None:  # contract §8: T_a · T_base_flange · T_b
+        predicted = robot.pattern_in_camera(T_a @ np.asarray(pose["T_base_flange"], float) @ T_b)
+    else:
+        predicted = robot.pattern_in_camera(robot.forward(pose["q_serial"], pose["q_parallel"], T_a, T_b))
     if pose.get("points_camera") is None:
         return robot.pattern_in_camera(np.asarray(pose["T_camera_platform"], float)), predicted
     measured = np.asarray(pose["points_camera"], float)
@@ -44,6 +47,10 @@ def residual_summary(d: np.ndarray) -> dict:
 
 def observability_at(robot: HybridRobot, meas: dict, T_a: np.ndarray, T_b: np.ndarray) -> dict:
     """The condition number of the poses' Fisher information at ``T_a``, ``T_b``."""
+    if meas["poses"] and meas["poses"][0].get("T_base_flange") is not None:
+        G = np.array([p["T_base_flange"] for p in meas["poses"]], float)
+        info = flange_pose_information(robot.pattern, G, T_a, T_b).sum(0)
+        return {"poses": len(G), "condition_number": finite_or_none(condition_number(info))}
     q = np.array([p["q_serial"] for p in meas["poses"]]).reshape(-1, robot.serial.dof)
     p = np.array([p["q_parallel"] for p in meas["poses"]]).reshape(-1, 3)
     if not len(q):
@@ -54,7 +61,7 @@ def observability_at(robot: HybridRobot, meas: dict, T_a: np.ndarray, T_b: np.nd
 
 def tool_tip_error(robot: HybridRobot, current, result: tuple[int, dict] | None) -> dict | None:
     """The result's predicted error at the tool tip at the ``current`` joints (None without either)."""
-    if current is None or result is None:
+    if current is None or result is None or robot.serial is None:
         return None
     rid, res = result
     u = point_uncertainty(

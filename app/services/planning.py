@@ -36,7 +36,7 @@ def next_pose(
     ``T_a`` so that the prediction passes through it: before a first solve the nominal values may
     be ~100 mm off. ``seed``: the candidates' random stream (default: the number of poses).
     """
-    robot = sessions.robot(session_id)
+    robot = sessions.require_kinematics(session_id, "planning a pose")
     meas, _ = sessions.measurement_file(session_id)
     est = sessions.estimate(session_id, meas)
     T_a, T_b = est.T_a, est.T_b

@@ -78,6 +78,11 @@ def activate_latest(sessions: SessionService, runtime: Runtime, session_id: str,
     """Put the session's latest result in force: stored first (it survives a restart), then in
     the supervisor. :class:`Conflict` with the first blocking check's refusal if it fails one."""
     result_id, result = sessions.latest_result(session_id)
+    if sessions.has_flange_poses(session_id):
+        raise Conflict(
+            "this result comes from flange poses (contract §8): its T_b is the platform on the flange, not "
+            "the triglide's base, so it cannot be the hybrid robot's calibration in force"
+        )
     checks = review(result, max_error_mm=runtime.settings.calibration_max_error_mm)
     refusals = [c["refusal"] for c in checks if c["blocking"] and not c["passed"]]
     if refusals:

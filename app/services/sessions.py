@@ -32,8 +32,18 @@ from calib_core.identification import calibrate
 from calib_core.robot import HybridRobot
 from calib_core.simulate import SimulationConfig
 
-POSE_FIELDS = ("q_serial", "q_parallel", "points_camera", "points_covariance", "T_camera_platform", "ordered", "images")
-LIST_FIELDS = ("q_serial", "q_parallel", "ordered", "images")  # what a pose listing without ``full`` carries
+POSE_FIELDS = (
+    "q_serial",
+    "q_parallel",
+    "T_base_flange",
+    "points_camera",
+    "points_covariance",
+    "T_camera_platform",
+    "ordered",
+    "images",
+)
+# What a pose listing without ``full`` carries: where the robot was (joints or flange pose), ``ordered``, ``images``.
+LIST_FIELDS = ("q_serial", "q_parallel", "T_base_flange", "ordered", "images")
 MAX_ID = 2**62  # SQLite integers are 64-bit: an index beyond cannot be stored, so it is simply unknown
 QUICK_ESTIMATE_POSES = 6  # from this many poses on, a quick solve beats the nominal values
 
@@ -144,6 +154,24 @@ class SessionService:
         with self.db.session() as s:
             return parse_robot(self._session(s, session_id).robot)
 
+    def has_flange_poses(self, session_id: str) -> bool:
+        """Whether the session's poses are flange poses (contract §8; its first pose decides)."""
+        with self.db.session() as s:
+            self._session(s, session_id)
+            first = s.scalar(select(PoseRow).where(PoseRow.session_id == session_id).order_by(PoseRow.index).limit(1))
+            return first is not None and first.T_base_flange is not None
+
+    def require_kinematics(self, session_id: str, what: str) -> HybridRobot:
+        """The session's robot, if ``what`` (planning, a capture) can use its kinematics; else
+        :class:`Conflict`: a robot known only by the flange poses it reports cannot be moved to a pose."""
+        robot = self.robot(session_id)
+        if robot.serial is None or robot.parallel is None or self.has_flange_poses(session_id):
+            raise Conflict(
+                f"{what} needs the robot's joint kinematics, and this session's robot is known only by the "
+                "flange poses it reports (contract §8): add its poses with T_base_flange instead"
+            )
+        return robot
+
     # ------------------------------------------------------------------------------ poses
     def add_pose(self, session_id: str, pose: dict, *, source: str = "api") -> dict:
         """Validate one pose against the session's robot (shapes, limits, stroke) and store it.
@@ -151,11 +179,14 @@ class SessionService:
         Returns after the commit: a 201 for it means the pose is on disk."""
         with self.db.session() as s:
             raw_robot = self._session(s, session_id).robot
-        parse_pose({k: v for k, v in pose.items() if v is not None}, parse_robot(raw_robot), "pose")
+        flange = parse_pose(
+            {k: v for k, v in pose.items() if v is not None}, parse_robot(raw_robot), "pose"
+        ).is_flange_pose
         for _ in range(20):  # two writers may pick the same next index: the loser retries
             try:
                 with self.db.session() as s:
                     self._session(s, session_id)  # still there
+                    self._check_same_kind(s, session_id, flange=flange)
                     last = s.scalar(select(func.max(PoseRow.index)).where(PoseRow.session_id == session_id))
                     row = PoseRow(
                         session_id=session_id,
@@ -171,6 +202,18 @@ class SessionService:
             except IntegrityError:
                 continue
         raise Busy("too many concurrent writes to this session; try again")
+
+    @staticmethod
+    def _check_same_kind(s: Session, session_id: str, *, flange: bool) -> None:
+        """Refuse a joint pose in a session of flange poses and vice versa (contract §8: the two
+        models differ, so one solve cannot take both)."""
+        first = s.scalar(select(PoseRow).where(PoseRow.session_id == session_id).order_by(PoseRow.index).limit(1))
+        if first is not None and (first.T_base_flange is not None) != flange:
+            have, given = ("flange poses", "joint values") if not flange else ("joint poses", "a flange pose")
+            raise Conflict(
+                f"this session holds {have}; a pose with {given} cannot join them (one solve cannot mix "
+                "joint and flange poses): start another session for it"
+            )
 
     def poses(self, session_id: str, *, full: bool = True) -> list[dict]:
         with self.db.session() as s:
