@@ -30,9 +30,14 @@ def point_jacobians(robot: HybridRobot, q_serial: Array, q_parallel: Array, T_a:
     ``q_serial`` (P, n), ``q_parallel`` (P, 3). Left perturbations: ``T_a ← exp(δ_a) T_a``,
     ``T_b ← exp(δ_b) T_b``, twist order (v, w).
     """
-    P = len(q_serial)
-    N = len(robot.pattern)
-    J = np.empty((P, 3 * N, 12))
+    return _jacobians(
+        lambda Ta, Tb: robot.pattern_in_camera(robot.forward(q_serial, q_parallel, Ta, Tb)), len(q_serial), T_a, T_b
+    )
+
+
+def _jacobians(corners, P: int, T_a: Array, T_b: Array) -> Array:
+    """``point_jacobians`` of ``corners(T_a, T_b)`` → (P, N, 3) camera-frame corners."""
+    J = None
     for k in range(12):
         step = _EPS[0] if k % 6 < 3 else _EPS[1]
         d = np.zeros(6)
@@ -41,7 +46,9 @@ def point_jacobians(robot: HybridRobot, q_serial: Array, q_parallel: Array, T_a:
         for sign in (1.0, -1.0):
             E = se3.exp_se3(sign * d)
             Ta, Tb = (E @ T_a, T_b) if k < 6 else (T_a, E @ T_b)
-            pts.append(robot.pattern_in_camera(robot.forward(q_serial, q_parallel, Ta, Tb)).reshape(P, -1))
+            pts.append(corners(Ta, Tb).reshape(P, -1))
+        if J is None:
+            J = np.empty((P, pts[0].shape[1], 12))
         J[:, :, k] = (pts[0] - pts[1]) / (2 * step)
     return J
 
@@ -60,6 +67,25 @@ def pose_information(
     q_serial, q_parallel = np.atleast_2d(q_serial), np.atleast_2d(q_parallel)
     J = point_jacobians(robot, q_serial, q_parallel, T_a, T_b)
     pts = robot.pattern_in_camera(robot.forward(q_serial, q_parallel, T_a, T_b))  # (P, N, 3)
+    return _information(J, pts, lateral_mm, depth_mm)
+
+
+def flange_pose_information(
+    pattern: Array, T_base_flange: Array, T_a: Array, T_b: Array, *, lateral_mm: float = 0.1, depth_mm: float = 0.3
+) -> Array:
+    """:func:`pose_information` for flange poses (contract §8), ``T_camera_platform = T_a G T_b``:
+    ``pattern`` (N, 3) platform frame, ``T_base_flange`` (P, 4, 4); (P, 12, 12)."""
+    G = np.asarray(T_base_flange, float).reshape(-1, 4, 4)
+
+    def corners(Ta: Array, Tb: Array) -> Array:
+        T = Ta @ G @ Tb
+        return np.einsum("pij,nj->pni", T[:, :3, :3], pattern) + T[:, None, :3, 3]
+
+    return _information(_jacobians(corners, len(G), T_a, T_b), corners(T_a, T_b), lateral_mm, depth_mm)
+
+
+def _information(J: Array, pts: Array, lateral_mm: float, depth_mm: float) -> Array:
+    """Per-pose Fisher information (P, 12, 12) from point Jacobians (P, 3N, 12) at points (P, N, 3)."""
     # Whiten each point's rows with L⁻¹ (Σ = L Lᵀ); then I = Σₙ (L⁻¹J)ᵀ(L⁻¹J) as one batched
     # matmul. (A three-operand einsum did the same in one long call that held the GIL ~0.1 s.)
     L = np.linalg.cholesky(ray_covariance(pts, lateral_mm, depth_mm))  # (P, N, 3, 3)
