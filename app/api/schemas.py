@@ -77,6 +77,7 @@ class PosePatch(Strict):
 class SolveIn(Strict):
     method: Literal["points-ml", "paper"] = "points-ml"
     robust: Literal["huber", "cauchy"] | None = None
+    robot_noise: Literal["auto", "on", "off"] = "auto"  # the robot's pose error as a noise term (docs/formats.md §8)
 
 
 class SelectionIn(Strict):

@@ -276,6 +276,7 @@ class SessionService:
         *,
         method: str = "points-ml",
         robust: str | None = None,
+        robot_noise: str = "auto",
         on_iteration: Callable[[dict], None] | None = None,
     ) -> dict:
         """Identify ``T_a``, ``T_b`` from the session's used poses; store and return the result
@@ -283,7 +284,10 @@ class SessionService:
         meas, indices = self.measurement_file(session_id)
         if len(indices) < 3:
             raise InputError(f"the session has {len(indices)} usable poses; at least 3 are needed")
-        result = calibrate(parse_measurements(meas), method=method, robust=robust, on_iteration=on_iteration).to_json()
+        ms = parse_measurements(meas)
+        result = calibrate(
+            ms, method=method, robust=robust, robot_noise=robot_noise, on_iteration=on_iteration
+        ).to_json()
         result["pose_indices"] = indices
         with self.db.session() as s:
             row = ResultRow(session_id=session_id, created_by=actor, method=method, pose_indices=indices, result=result)

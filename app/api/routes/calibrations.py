@@ -122,7 +122,13 @@ async def solve(sid: str, sessions: SessionsDep, hub: HubDep, p: CanCalibrate, b
 
     try:
         result = await run_in_threadpool(
-            sessions.solve, sid, p.actor, method=body.method, robust=body.robust, on_iteration=progress
+            sessions.solve,
+            sid,
+            p.actor,
+            method=body.method,
+            robust=body.robust,
+            robot_noise=body.robot_noise,
+            on_iteration=progress,
         )
     except Exception as exc:
         hub.publish("solve", session=sid, state="failed", reason=str(exc))

@@ -48,6 +48,8 @@ def test_a_session_of_flange_poses_solves_near_the_truth(service, result_validat
     assert result["noise"]["model"] == "ray+robot" and result["noise"]["robot_translation_mm"] > 0
     for got, truth in ((result["T_a"], DATA.T_a), (result["T_b"], DATA.T_b)):
         assert np.linalg.norm(np.asarray(got)[:3, 3] - truth[:3, 3]) < 2.0  # σ ~0.3 mm at 14 poses
+    r = service.post(f"/calibrations/{sid}/solve", role="technician", json={"robot_noise": "off"})
+    assert r.status_code == 200 and r.json()["noise"]["model"] == "ray"  # the camera-only model, on request
     # Inspection works from the flange poses; planning and activation need joint kinematics.
     assert service.get(f"/calibrations/{sid}/poses/3/corners").status_code == 200
     obs = service.get(f"/calibrations/{sid}/observability").json()
