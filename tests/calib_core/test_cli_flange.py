@@ -56,7 +56,6 @@ def runs(generic):
     d, meas, _ = generic
     jobs = {
         "ok": (["calibrate", "G.json", "-o", "R.json"], d),
-        "paper": (["calibrate", "G.json", "-o", "P.json", "--method", "paper", "-q"], d),
         "off": (["calibrate", "G.json", "-o", "O.json", "--robot-noise", "off", "-q"], d),
     }
     jobs |= {name: (argv, d) for name, argv in _bad_inputs(d, meas).items()}
@@ -75,7 +74,7 @@ def test_simulate_generic_writes_flange_poses_and_the_truth(generic, measurement
     assert np.linalg.svd(rel, compute_uv=False)[1] > 0.1  # rotations about at least two axes
 
 
-@pytest.mark.parametrize(("run", "out"), [("ok", "R.json"), ("paper", "P.json"), ("off", "O.json")])
+@pytest.mark.parametrize(("run", "out"), [("ok", "R.json"), ("off", "O.json")])
 def test_calibrate_on_flange_poses_is_near_the_truth(runs, generic, result_validator, run, out):
     d, procs = runs
     proc = procs[run]

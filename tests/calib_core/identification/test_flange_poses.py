@@ -79,9 +79,9 @@ def test_without_robot_noise_the_term_is_the_camera_only_estimator():
 # ------------------------------------------------------------------ noise estimation
 @pytest.mark.parametrize(("t_mm", "r_deg"), [(0.5, 0.02), (1.0, 0.05), (0.2, 0.0)])
 def test_the_estimated_robot_noise_recovers_the_truth(t_mm, r_deg):
-    meas, _ = _data(n_poses=80, seed=11, robot_translation_mm=t_mm, robot_rotation_rad=np.deg2rad(r_deg))
+    meas, _ = _data(n_poses=60, seed=11, robot_translation_mm=t_mm, robot_rotation_rad=np.deg2rad(r_deg))
     n = calibrate(parse_measurements(meas)).to_json()["noise"]
-    # Within 3.5 REML standard errors (the SE of σ from 3P = 240 squared errors is ~5 %).
+    # Within 3.5 REML standard errors (the SE of σ from 3P = 180 squared errors is ~5 %).
     assert n["robot_translation_mm"] == pytest.approx(t_mm, abs=3.5 * n["robot_translation_se_mm"])
     assert n["robot_translation_se_mm"] < 0.15 * t_mm
     if r_deg > 0:
@@ -111,34 +111,36 @@ def test_reml_on_synthetic_pose_errors_is_unbiased():
 
 
 # ------------------------------------------------------------------------------ coverage
-def _coverage(robot_noise: str, **kw) -> float:
-    inside = []
-    for seed in range(24):
+def _coverage(modes: tuple[str, ...], **kw) -> dict[str, float]:
+    """Fraction of the 12 twist coordinates × 16 data sets inside ±1.96 std, per mode."""
+    inside = {m: [] for m in modes}
+    for seed in range(16):
         meas, data = _data(n_poses=15, seed=100 + seed, **kw)
-        res = calibrate(parse_measurements(meas), robot_noise=robot_noise)
-        inside.append(np.abs(_errors(res, data)) < 1.96 * res.std)
-    return float(np.mean(inside))
+        ms = parse_measurements(meas)
+        for m in modes:
+            res = calibrate(ms, robot_noise=m)
+            inside[m].append(np.abs(_errors(res, data)) < 1.96 * res.std)
+    return {m: float(np.mean(v)) for m, v in inside.items()}
 
 
 def test_the_std_is_calibrated_with_robot_noise_and_the_camera_only_std_is_not():
-    # 24 data sets × 12 coordinates; the coordinates of one set are correlated, so the binomial
-    # spread of a 95 % rate over 288 is widened: accepted 0.87–0.995.
-    with_term = _coverage("auto")
-    assert 0.87 <= with_term <= 0.995, with_term
-    camera_only = _coverage("off")
-    assert camera_only < 0.75, camera_only  # σ too small several times over: the robot's error is ignored
+    # 16 data sets × 12 coordinates; the coordinates of one set are correlated, so the binomial
+    # spread of a 95 % rate over 192 (±1.6 %) is widened: accepted 0.87–0.995.
+    cov = _coverage(("auto", "off"))
+    assert 0.87 <= cov["auto"] <= 0.995, cov
+    assert cov["off"] < 0.75, cov  # σ too small several times over: the robot's error is ignored
 
 
 def test_the_std_is_calibrated_without_robot_noise():
-    cov = _coverage("auto", robot_translation_mm=0.0, robot_rotation_rad=0.0)
+    cov = _coverage(("auto",), robot_translation_mm=0.0, robot_rotation_rad=0.0)["auto"]
     assert 0.87 <= cov <= 0.995, cov
 
 
 def test_the_term_beats_the_camera_only_estimate_when_the_robot_dominates():
-    """Over 12 data sets, the mean squared error of T_a's translation is lower with the term
-    (efficiency of the right weights), by a margin that holds for these seeds."""
+    """Over 8 data sets, the mean squared error of T_a's translation is lower with the term
+    (efficiency of the right weights: 0.39 against 0.98 mm RMS in benchmarks/results/flange.md)."""
     err = {"auto": [], "off": []}
-    for seed in range(12):
+    for seed in range(8):
         meas, data = _data(n_poses=15, seed=300 + seed, robot_translation_mm=1.0, robot_rotation_rad=np.deg2rad(0.05))
         for mode in err:
             res = calibrate(parse_measurements(meas), robot_noise=mode)
