@@ -34,7 +34,13 @@ def point_jacobians(robot: HybridRobot, q_serial: Array, q_parallel: Array, T_a:
     q_serial, q_parallel = np.atleast_2d(q_serial), np.atleast_2d(q_parallel)
     A = T_a @ robot.serial.forward_kinematics(q_serial)  # (P, 4, 4) T_camera_flange
     flange = robot.pattern_in_camera(T_b @ robot.parallel.forward_kinematics(q_parallel))  # (P, N, 3)
-    y = np.einsum("pij,pnj->pni", A[:, :3, :3], flange) + A[:, None, :3, 3]  # (P, N, 3)
+    return _jacobians(A, flange)
+
+
+def _jacobians(T_camera_flange: Array, flange: Array) -> Array:
+    """``point_jacobians`` from ``T_a G`` (P, 4, 4) and the corners in the flange frame (P, N, 3)."""
+    A = T_camera_flange
+    y = np.einsum("pij,pnj->pni", A[:, :3, :3], flange) + A[:, None, :3, 3]  # (P, N, 3) camera frame
     P, N = y.shape[:2]
     R = A[:, None, :3, :3]  # (P, 1, 3, 3)
     J = np.empty((P, N, 3, 12))
@@ -59,6 +65,24 @@ def pose_information(
     q_serial, q_parallel = np.atleast_2d(q_serial), np.atleast_2d(q_parallel)
     J = point_jacobians(robot, q_serial, q_parallel, T_a, T_b)
     pts = robot.pattern_in_camera(robot.forward(q_serial, q_parallel, T_a, T_b))  # (P, N, 3)
+    return _information(J, pts, lateral_mm, depth_mm)
+
+
+def flange_pose_information(
+    pattern: Array, T_base_flange: Array, T_a: Array, T_b: Array, *, lateral_mm: float = 0.1, depth_mm: float = 0.3
+) -> Array:
+    """:func:`pose_information` for flange poses (contract §8), ``T_camera_platform = T_a G T_b``:
+    ``pattern`` (N, 3) platform frame, ``T_base_flange`` (P, 4, 4); (P, 12, 12)."""
+    G = np.asarray(T_base_flange, float).reshape(-1, 4, 4)
+
+    A = T_a @ G  # (P, 4, 4) T_camera_flange
+    flange = np.broadcast_to(pattern @ T_b[:3, :3].T + T_b[:3, 3], (len(G), *np.shape(pattern)))
+    pts = np.einsum("pij,pnj->pni", A[:, :3, :3], flange) + A[:, None, :3, 3]
+    return _information(_jacobians(A, flange), pts, lateral_mm, depth_mm)
+
+
+def _information(J: Array, pts: Array, lateral_mm: float, depth_mm: float) -> Array:
+    """Per-pose Fisher information (P, 12, 12) from point Jacobians (P, 3N, 12) at points (P, N, 3)."""
     # Whiten each point's rows with L⁻¹ (Σ = L Lᵀ); then I = Σₙ (L⁻¹J)ᵀ(L⁻¹J) as one batched
     # matmul. (A three-operand einsum did the same in one long call that held the GIL ~0.1 s.)
     L = np.linalg.cholesky(ray_covariance(pts, lateral_mm, depth_mm))  # (P, N, 3, 3)

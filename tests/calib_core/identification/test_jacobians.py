@@ -180,3 +180,27 @@ def test_design_point_jacobians_match_finite_differences(robot, raw_robot):
     steps = np.r_[np.full(3, 1e-3), np.full(3, 1e-6), np.full(3, 1e-3), np.full(3, 1e-6)]
     expected = _fd_columns(points, np.zeros(12), steps)
     _assert_columns_close(point_jacobians(robot, q, p, T_a, T_b).reshape(-1, 12), expected)
+
+
+def test_flange_pose_information_matches_finite_differences(robot):
+    """``flange_pose_information`` (a flange session's observability, contract §8) is JᵀΣ⁻¹J with J
+    the central-difference Jacobian of ``T_a G T_b x`` under left perturbations of T_a and T_b."""
+    from calib_core.identification.design import flange_pose_information
+
+    rng = np.random.default_rng(7)
+    G = np.stack([se3.exp_se3(np.r_[rng.normal(0, 200, 3), rng.normal(0, 0.8, 3)]) for _ in range(4)])
+    T_a = se3.exp_se3(np.r_[10.0, -20.0, 900.0, 0.3, -0.2, 0.1])
+    T_b = se3.exp_se3(np.r_[5.0, 3.0, 60.0, 0.1, 0.2, -0.3])
+    X = robot.pattern
+
+    def points(delta: np.ndarray) -> np.ndarray:
+        T = se3.exp_se3(delta[:6]) @ T_a @ G @ se3.exp_se3(delta[6:]) @ T_b
+        return (np.einsum("pij,nj->pni", T[:, :3, :3], X) + T[:, None, :3, 3]).reshape(-1)
+
+    J = _fd_columns(points, np.zeros(12), STEPS).reshape(len(G), -1, 12)
+    pts = points(np.zeros(12)).reshape(len(G), -1, 3)
+    W = np.linalg.inv(ray_covariance(pts, 0.1, 0.3))  # (P, N, 3, 3)
+    Jp = J.reshape(len(G), -1, 3, 12)
+    expected = np.einsum("pnai,pnab,pnbj->pij", Jp, W, Jp)
+    got = flange_pose_information(X, G, T_a, T_b)
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-9 * np.abs(expected).max())
