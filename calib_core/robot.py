@@ -7,6 +7,7 @@ serial base in the camera frame and ``T_b`` the parallel base in the flange fram
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -15,6 +16,9 @@ from . import se3
 from .se3 import Array
 from .serial import SerialArm
 from .triglide import Triglide
+
+if TYPE_CHECKING:
+    from .vision.charuco import CharucoSpec
 
 
 @dataclass(frozen=True)
@@ -27,6 +31,7 @@ class HybridRobot:
     pattern_rows: int | None = None
     pattern_cols: int | None = None
     tool_point: Array = field(default_factory=lambda: np.zeros(3))  # platform frame, mm
+    charuco: CharucoSpec | None = None  # a ChArUco board (contract §7); None: a chessboard
 
     def check(self, q_serial: ArrayLike, q_parallel: ArrayLike) -> None:
         """Raise :class:`~calib_core.errors.ReachError` if any pose is off limits or unreachable."""
