@@ -44,6 +44,7 @@ class Pose:
     T_camera_platform: Array | None = None  # (4, 4)
     ordered: bool = True
     points_covariance: Array | None = None  # (N, 3, 3) mm², camera frame (optional)
+    ids: Array | None = None  # (N,) int: the pattern point of each row of points_camera (contract §7)
 
 
 @dataclass(frozen=True)
@@ -246,11 +247,14 @@ def parse_robot(obj: Any, where: str = "robot") -> HybridRobot:
 
     wpat = _join(where, "pattern")
     pat = _object(_get(obj, "pattern", where), wpat)
+    charuco = parse_charuco_pattern(pat, wpat)  # None: a chessboard
     rows, cols = pat.get("rows"), pat.get("cols")
     for k, v in (("rows", rows), ("cols", cols)):
         if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 2):
             raise InputError(f"{wpat}.{k}: expected an integer ≥ 2")
-    if "points" in pat:
+    if charuco is not None:  # rows, cols count squares; the points are the inner corners
+        points, rows, cols = charuco.points(), charuco.corner_rows, charuco.corner_cols
+    elif "points" in pat:
         points = as_array(pat["points"], (None, 3), f"{wpat}.points")
         if rows is not None and cols is not None and rows * cols != len(points):
             raise InputError(f"{wpat}: rows × cols = {rows * cols} but {len(points)} points are given")
@@ -266,7 +270,43 @@ def parse_robot(obj: Any, where: str = "robot") -> HybridRobot:
     if len(points) < 3:
         raise InputError(f"{wpat}: at least 3 points are needed")
     tool = as_array(obj.get("tool_point", [0, 0, 0]), (3,), f"{where}.tool_point")
-    return HybridRobot(serial, triglide, points, rows, cols, tool)
+    return HybridRobot(serial, triglide, points, rows, cols, tool, charuco=charuco)
+
+
+PATTERN_TYPES = ("chessboard", "charuco")
+
+
+def parse_charuco_pattern(pat: dict, where: str = "robot.pattern"):
+    """The :class:`~calib_core.vision.charuco.CharucoSpec` of a ``pattern`` with ``"type": "charuco"``
+    (contract §7: ``dictionary``, ``rows``, ``cols`` squares, ``square_mm``, ``marker_mm``), None for
+    a chessboard (``type`` absent or ``"chessboard"``); :class:`InputError` otherwise."""
+    ptype = pat.get("type", "chessboard")
+    if ptype not in PATTERN_TYPES:
+        raise InputError(f"{where}.type: expected one of {', '.join(map(repr, PATTERN_TYPES))}, got {ptype!r}")
+    if ptype == "chessboard":
+        return None
+    from .vision.charuco import check_charuco  # OpenCV's aruco module: only for ChArUco boards
+
+    if "points" in pat:
+        raise InputError(f"{where}.points: a ChArUco board's points follow from its squares; leave 'points' out")
+    values = [_get(pat, k, where) for k in ("dictionary", "rows", "cols", "square_mm", "marker_mm")]
+    return check_charuco(*values, where=where)
+
+
+def _pose_ids(value: Any, n_rows: int, n_points: int, where: str) -> Array:
+    """A pose's ``ids`` (contract §7): one distinct pattern point index per row of ``points_camera``."""
+    if not isinstance(value, list) or any(isinstance(v, bool) or not isinstance(v, int) for v in value):
+        raise InputError(f"{where}: expected a list of integer pattern point indices")
+    ids = np.asarray(value, dtype=int).reshape(-1)
+    if len(ids) != n_rows:
+        raise InputError(f"{where}: {len(ids)} ids for {n_rows} rows of points_camera (give one id per row)")
+    bad = ids[(ids < 0) | (ids >= n_points)]
+    if bad.size:
+        raise InputError(f"{where}: id {int(bad[0])} is not a pattern point (the pattern has points 0…{n_points - 1})")
+    uniq, counts = np.unique(ids, return_counts=True)
+    if np.any(counts > 1):
+        raise InputError(f"{where}: id {int(uniq[counts > 1][0])} is given twice (each corner once)")
+    return ids
 
 
 # ------------------------------------------------------------------------ measurements (§2)
@@ -281,10 +321,16 @@ def parse_pose(p: Any, robot: HybridRobot, w: str = "pose", *, check_reach: bool
     ordered = p.get("ordered", True)
     if not isinstance(ordered, bool):
         raise InputError(f"{w}.ordered: expected true or false")
-    pts = T = cov = None
+    pts = T = cov = ids = None
+    if p.get("ids") is not None and "points_camera" not in p:
+        raise InputError(f"{w}.ids: only a pose with 'points_camera' can carry ids")
     if "points_camera" in p:
         pts = as_array(p["points_camera"], (None, 3), f"{w}.points_camera")
-        if ordered and len(pts) != n_points:
+        if p.get("ids") is not None:
+            if not ordered:
+                raise InputError(f'{w}.ids: points with ids are in a known order; leave out "ordered": false')
+            ids = _pose_ids(p["ids"], len(pts), n_points, f"{w}.ids")
+        if ordered and ids is None and len(pts) != n_points:
             raise InputError(
                 f"{w}.points_camera: {len(pts)} points, but the pattern has {n_points} "
                 '(give all of them in pattern order, or set "ordered": false)'
@@ -307,7 +353,7 @@ def parse_pose(p: Any, robot: HybridRobot, w: str = "pose", *, check_reach: bool
             robot.parallel.platform_position(qp)
         except InputError as exc:
             raise type(exc)(f"{w}: {exc}") from None
-    return Pose(qs, qp, pts, T, ordered, cov)
+    return Pose(qs, qp, pts, T, ordered, cov, ids)
 
 
 def parse_measurements(obj: Any, *, check_reach: bool = True) -> MeasurementSet:

@@ -127,7 +127,7 @@ def build_problem(ms: MeasurementSet, *, prior: tuple[Array, Array] | None = Non
             "turn, so its pose cannot be told from unordered points alone"
         )
 
-    if all(p.points_camera is not None and p.ordered for p in ms.poses):
+    if all(p.points_camera is not None and p.ordered and p.ids is None for p in ms.poses):
         return _build_ordered(ms, G, P_platform)
 
     T_measured = np.empty((n, 4, 4))
@@ -135,7 +135,7 @@ def build_problem(ms: MeasurementSet, *, prior: tuple[Array, Array] | None = Non
     counts = np.zeros(n, dtype=int)
     unordered = np.zeros(n, dtype=bool)
     matched = np.ones(n)
-    ordered_idx = [i for i, p in enumerate(ms.poses) if p.points_camera is not None and p.ordered]
+    ordered_idx = [i for i, p in enumerate(ms.poses) if p.points_camera is not None and p.ordered and p.ids is None]
     if ordered_idx:  # one batched Umeyama for all ordered poses
         Y = np.stack([ms.poses[i].points_camera for i in ordered_idx])
         T_measured[ordered_idx] = umeyama(X, Y)
@@ -146,6 +146,9 @@ def build_problem(ms: MeasurementSet, *, prior: tuple[Array, Array] | None = Non
             idx = np.arange(len(X))  # a measured pose stands for its virtual corners
             y = X @ pose.T_camera_platform[:3, :3].T + pose.T_camera_platform[:3, 3]
             cov = None
+        elif pose.ids is not None:  # the corners seen of a partly hidden board (ChArUco, contract §7)
+            idx, y, cov = pose.ids, pose.points_camera, pose.points_covariance
+            T_measured[i] = umeyama(X[idx], y)
         elif pose.ordered:
             idx, y, cov = np.arange(len(X)), pose.points_camera, pose.points_covariance
         else:
