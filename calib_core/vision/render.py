@@ -223,6 +223,114 @@ def board_texture(
 _board_texture_cached = lru_cache(maxsize=8)(board_texture)
 
 
+# ----------------------------------------------------------------------------- ChArUco texture
+OCCLUDER_GREY = 165.0
+"""Reflectance (0–255) of an occluder drawn on the board (a gloved hand, an instrument's shaft)."""
+
+
+@dataclass(frozen=True)
+class TextureTable:
+    """A board low-passed by a Gaussian, as a 2-D table for one ``cv2.remap``: ``table`` (H, W, 2)
+    float32 holds ``(α, ink)`` per texel (coverage of the board's outline, and of its black ink,
+    zero beyond the outline padded for the blur's tails); ``affine`` (3, 3, homogeneous) maps board
+    mm ``(x, y, 1)`` to table coordinates (OpenCV convention: 0 is a texel's centre). The
+    premultiplied reflectance is ``ρα = α − ink``, as :class:`BoardProfiles`' ``e_x e_y + o_x o_y``."""
+
+    table: np.ndarray
+    affine: Array
+    half_extent_mm: tuple[float, float]
+
+
+@dataclass(frozen=True, eq=False)
+class CharucoTexture:
+    """A ChArUco board (``cv2.aruco.CharucoBoard.generateImage``) as a texture, and where it lies.
+
+    ``image`` (H, W) uint8 reflectance with pixel (0, 0) at the board's −x, −y corner and columns
+    along the platform's x; the squares have an integer number of texels, so every chessboard
+    corner is a texel corner: corner id k is exactly pattern point k of
+    :meth:`calib_core.vision.charuco.CharucoSpec.points` (``rows`` × ``cols`` squares of
+    ``square_mm``, centred on the platform origin). ``affine`` (2, 3) maps board mm to texel
+    coordinates; ``size_mm`` is the outline with its white margin. Occluders (polygons in board mm)
+    are painted into ``image`` at :data:`OCCLUDER_GREY`.
+    """
+
+    image: np.ndarray
+    affine: Array
+    rows: int
+    cols: int
+    square_mm: float
+    size_mm: tuple[float, float]
+    _tables: dict = field(default_factory=dict, repr=False, compare=False)
+
+    @property
+    def texels_per_mm(self) -> tuple[float, float]:
+        return float(self.affine[0, 0]), float(self.affine[1, 1])
+
+    def profiles(self, sigma_texels: float) -> TextureTable:
+        """The board low-passed by a Gaussian of ``sigma_texels`` (rounded to 0.2 texel; a few cached)."""
+        sigma = round(max(float(sigma_texels), 0.0) * 5) / 5
+        with _CACHE_LOCK:
+            hit = self._tables.pop(sigma, None)
+            if hit is not None:
+                self._tables[sigma] = hit
+                return hit
+        pad = math.ceil(3.0 * sigma) + 2
+        alpha = np.zeros((self.image.shape[0] + 2 * pad, self.image.shape[1] + 2 * pad, 2), np.float32)
+        alpha[pad:-pad, pad:-pad, 0] = 1.0
+        alpha[pad:-pad, pad:-pad, 1] = 1.0 - self.image.astype(np.float32) / np.float32(255.0)
+        if sigma > 0.1:
+            alpha = cv2.GaussianBlur(alpha, (0, 0), sigma, borderType=cv2.BORDER_CONSTANT)
+        alpha.setflags(write=False)
+        affine = np.vstack([self.affine, [0.0, 0.0, 1.0]])
+        affine[:2, 2] += pad
+        affine.setflags(write=False)
+        sx, sy = self.texels_per_mm
+        hit = TextureTable(alpha, affine, (self.size_mm[0] / 2 + pad / sx, self.size_mm[1] / 2 + pad / sy))
+        with _CACHE_LOCK:
+            if len(self._tables) >= 8:  # each is a few MB
+                self._tables.pop(next(iter(self._tables)), None)
+            self._tables[sigma] = hit
+        return hit
+
+
+def charuco_texture(
+    spec,
+    *,
+    px_per_mm: float = 8.0,
+    margin_squares: float = 0.5,
+    occluders: tuple = (),
+) -> CharucoTexture:
+    """The texture of the ChArUco board ``spec`` (:class:`calib_core.vision.charuco.CharucoSpec`),
+    ``px_per_mm`` rounded so a square is a whole number of texels, with a white margin of
+    ``margin_squares`` squares; ``occluders``: polygons ((K, 2) board mm, platform frame, z = 0)
+    drawn over the board, anti-aliased (cached on all of these)."""
+    polys = tuple(tuple(map(tuple, np.asarray(poly, float).reshape(-1, 2).tolist())) for poly in occluders)
+    return _charuco_texture(spec, float(px_per_mm), float(margin_squares), polys)
+
+
+@lru_cache(maxsize=8)
+def _charuco_texture(spec, px_per_mm: float, margin_squares: float, occluders: tuple) -> CharucoTexture:
+    n = max(round(spec.square_mm * px_per_mm), 4)  # texels per square
+    scale = n / spec.square_mm
+    pad = round(margin_squares * n)
+    board = spec.board().generateImage((spec.cols * n, spec.rows * n), marginSize=0, borderBits=1)
+    image = np.full((spec.rows * n + 2 * pad, spec.cols * n + 2 * pad), 255, np.uint8)
+    image[pad : pad + spec.rows * n, pad : pad + spec.cols * n] = board
+    size = (image.shape[1] / scale, image.shape[0] / scale)
+    # texel j covers x ∈ [j, j+1]/scale − size/2 (board mm), its centre (coordinate j) at (j + ½)/scale − size/2.
+    affine = np.array([[scale, 0.0, size[0] / 2 * scale - 0.5], [0.0, scale, size[1] / 2 * scale - 0.5]])
+    if occluders:
+        shift = 4  # fillPoly's fractional bits: 1/16 texel
+        mask = np.zeros(image.shape, np.uint8)
+        for poly in occluders:
+            xy = np.asarray(poly, float) @ affine[:, :2].T + affine[:, 2]
+            cv2.fillPoly(mask, [np.round(xy * (1 << shift)).astype(np.int32)], 255, cv2.LINE_AA, shift)
+        m = mask.astype(np.float32) / 255.0
+        image = np.round(image * (1 - m) + OCCLUDER_GREY * m).astype(np.uint8)
+    image.setflags(write=False)
+    return CharucoTexture(image, affine, spec.rows, spec.cols, float(spec.square_mm), size)
+
+
 # ----------------------------------------------------------------------------------- camera
 _GRIDS: dict[tuple, tuple[np.ndarray, Array]] = {}
 
@@ -464,15 +572,19 @@ def _composite(camera: StereoCamera, side: str, prepared, bg: np.ndarray, levels
     # on a 1-row image; zero beyond them): a few kB that stay in cache, where sampling a 2-D
     # texture 3–8× finer than the image missed the cache on almost every pixel (2–3× slower).
     u, v = cv2.split(maps)
-    zeros = _zeros(u.shape)
-    along_x = cv2.remap(profiles.along_x, u, zeros, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    along_y = cv2.remap(profiles.along_y, v, zeros, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    alpha, even, odd = cv2.split(cv2.multiply(along_x, along_y))  # α, e_x e_y, o_x o_y
+    if isinstance(profiles, TextureTable):  # a ChArUco board: not separable, one 2-D lookup
+        alpha, ink = cv2.split(cv2.remap(profiles.table, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT))
+    else:
+        zeros = _zeros(u.shape)
+        along_x = cv2.remap(profiles.along_x, u, zeros, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        along_y = cv2.remap(profiles.along_y, v, zeros, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        alpha, even, odd = cv2.split(cv2.multiply(along_x, along_y))  # α, e_x e_y, o_x o_y
+        ink = cv2.add(even, odd)
     black, white = (float(v) for v in levels)
     # bg (1 − α) + black α + (white − black) ρα, with ρα = α − (e_x e_y + o_x o_y) the
     # premultiplied reflectance; the back of the board is BACK_GREY card.
     if front:
-        image = cv2.addWeighted(alpha, white, cv2.add(even, odd), black - white, 0.0)
+        image = cv2.addWeighted(alpha, white, ink, black - white, 0.0)
     else:
         image = cv2.multiply(alpha, BACK_GREY)
     image = cv2.add(image, bg)
@@ -493,9 +605,21 @@ class LiveRenderer:
     lookups, ~0.4 ms standing still.
     """
 
-    def __init__(self, camera: StereoCamera, rows: int, cols: int, square_mm: float, *, seed: int = 0, **options):
+    def __init__(
+        self,
+        camera: StereoCamera,
+        rows: int,
+        cols: int,
+        square_mm: float,
+        *,
+        seed: int = 0,
+        texture: BoardTexture | CharucoTexture | None = None,
+        **options,
+    ):
         self.camera, self.options = camera, options
-        self.texture = _board_texture_cached(rows, cols, float(square_mm), px_per_mm=8.0, margin_squares=1.0)
+        if texture is None:  # the chessboard of rows × cols inner corners; or the given board (ChArUco)
+            texture = _board_texture_cached(rows, cols, float(square_mm), px_per_mm=8.0, margin_squares=1.0)
+        self.texture = texture
         self.rng = np.random.default_rng(seed)
         w, h = camera.image_size
         self.noise = NoiseBank((h, w), seed=seed)
@@ -643,15 +767,20 @@ def render_pair(
     rng: np.random.Generator | None,
     px_per_mm: float = 8.0,
     margin_squares: float = 1.0,
+    texture: BoardTexture | CharucoTexture | None = None,
     **options,
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(left, right)`` uint8 images (height, width) of the board at ``T_camera_platform`` (4, 4).
 
     ``rows`` × ``cols`` inner corners of ``square_mm`` (contract §1); ``px_per_mm`` and
     ``margin_squares`` go to :func:`board_texture` (cached), ``options`` to :func:`render_view`.
-    The two images get independent noise from ``rng``.
+    ``texture``: another board to draw instead (:func:`charuco_texture`; then ``rows``, ``cols``,
+    ``square_mm`` are unused). The two images get independent noise from ``rng``.
     """
-    texture = _board_texture_cached(rows, cols, float(square_mm), px_per_mm=px_per_mm, margin_squares=margin_squares)
+    if texture is None:
+        texture = _board_texture_cached(
+            rows, cols, float(square_mm), px_per_mm=px_per_mm, margin_squares=margin_squares
+        )
     return (
         render_view(camera, "left", T_camera_platform, texture, rng=rng, **options),
         render_view(camera, "right", T_camera_platform, texture, rng=rng, **options),
