@@ -89,7 +89,12 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         raise InputError("--stereo is the camera whose images are rendered: it needs --images DIR")
     raw = read_json(args.robot) if args.robot else default_robot_description()
     raw = raw.get("robot", raw) if isinstance(raw, dict) else raw
+    spec = charuco_from_options(args)
+    if spec is not None:  # the robot's board replaced by this ChArUco board
+        raw = {**raw, "pattern": spec.to_json()} if isinstance(raw, dict) else raw
     robot = parse_robot(raw)
+    if args.occlusion and robot.charuco is None:
+        raise InputError("--occlusion hides parts of a ChArUco board: add --board charuco (or a robot with one)")
     if args.poses < 3:
         raise InputError(f"--poses must be at least 3, got {args.poses}")
     cfg = SimulationConfig(
@@ -98,6 +103,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         lateral_mm=args.lateral_noise,
         depth_mm=args.depth_noise,
         write_noise_model=args.write_noise_model,
+        occlusion=args.occlusion or 0.0,
     )
     if args.no_nominal:
         cfg.nominal = None
@@ -106,7 +112,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     if images is not None:
         from .vision.camera import StereoCamera, default_stereo_camera
 
-        board = _rendered_board(raw, robot)
+        board = robot.charuco if robot.charuco is not None else _rendered_board(raw, robot)
         cfg.view = cfg.view.seen_by(StereoCamera.load(args.stereo) if args.stereo else default_stereo_camera())
         # Check the output folders now, not after rendering every image.
         for path in (Path(args.output), Path(truth_path)):
@@ -125,7 +131,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _write_images(images: Path, cfg, data, board: tuple[int, int, float], output: Path, truth: Path) -> None:
+def _write_images(images: Path, cfg, data, board, output: Path, truth: Path) -> None:
     """Render every pose's stereo pair into ``images``, save the camera, and reference both.
 
     Adds ``"images": {"left", "right"}`` (relative to the measurement file's folder) to each pose
@@ -136,16 +142,21 @@ def _write_images(images: Path, cfg, data, board: tuple[int, int, float], output
     import cv2
     import numpy as np
 
-    from .vision.render import render_pair
+    from .vision.render import charuco_texture, render_pair
 
     images.mkdir(parents=True, exist_ok=True)
-    rows, cols, square = board
+    # ``board``: (rows, cols, square_mm) of a chessboard, or a ChArUco board (with each pose's occluder).
+    rows, cols, square = board if isinstance(board, tuple) else (0, 0, 0.0)
     # Image noise from its own stream, so the simulated points do not depend on the rendering.
     rng = np.random.default_rng([cfg.seed, 0x1A6E5])
     digits = max(3, len(str(cfg.n_poses - 1)))
     meas_dir, truth_dir = output.parent, truth.parent
     for i, (T, pose) in enumerate(zip(data.T_camera_platform, data.measurements["poses"], strict=True)):
-        pair = render_pair(cfg.view.stereo, T, rows, cols, square, rng=rng)
+        texture = None
+        if not isinstance(board, tuple):
+            hand = data.occluders[i] if data.occluders else None
+            texture = charuco_texture(board, occluders=() if hand is None else (hand,))
+        pair = render_pair(cfg.view.stereo, T, rows, cols, square, rng=rng, texture=texture)
         refs = {}
         for side, image in zip(("left", "right"), pair, strict=True):
             path = images / f"pose_{i:0{digits}d}_{side}.png"
@@ -165,6 +176,17 @@ def _cmd_measure(args: argparse.Namespace) -> int:
     from .vision.detect import check_board
     from .vision.measure import measure_pair, read_image
 
+    spec = charuco_from_options(args)
+    if spec is not None:
+        from .vision.charuco import measure_charuco_pair
+
+        camera = StereoCamera.load(args.stereo)
+        left, right = read_image(args.left, camera), read_image(args.right, camera)
+        m = measure_charuco_pair(camera, left, right, spec, pixel_sigma=args.pixel_sigma, refine=not args.no_refine)
+        _write_or_print(args.output, m.to_json())
+        return 0
+    if args.rows is None or args.cols is None:
+        raise InputError("measure needs --rows and --cols (inner corners) for a chessboard, or --board charuco")
     check_board(args.rows, args.cols)
     if not args.square > 0:
         raise InputError(f"--square must be positive, got {args.square}")
@@ -190,8 +212,57 @@ def _cmd_measure(args: argparse.Namespace) -> int:
     return 0
 
 
+CHARUCO_OPTIONS = ("dictionary", "squares_x", "squares_y", "marker")
+
+
+def charuco_from_options(args: argparse.Namespace):
+    """The ChArUco board of ``--board charuco --dictionary D --squares-x C --squares-y R --square S
+    --marker M`` (contract §7), or None for ``--board chessboard``; mixed-up options are refused."""
+    given = [k for k in CHARUCO_OPTIONS if getattr(args, k, None) is not None]
+    if args.board != "charuco":
+        if given:
+            flag = "--" + given[0].replace("_", "-")
+            raise InputError(f"{flag} describes a ChArUco board: add --board charuco")
+        return None
+    from .vision.charuco import check_charuco
+
+    for flag in ("rows", "cols"):
+        if getattr(args, flag, None) is not None:
+            raise InputError(
+                f"--{flag} counts a chessboard's inner corners: a ChArUco board takes --squares-x/--squares-y"
+            )
+    missing = [k for k in (*CHARUCO_OPTIONS, "square") if getattr(args, k, None) is None]
+    if missing:
+        names = ", ".join("--" + k.replace("_", "-") for k in missing)
+        raise InputError(f"--board charuco needs {names}")
+    return check_charuco(
+        args.dictionary, args.squares_y, args.squares_x, args.square, args.marker,
+        where="--board charuco",
+    )  # fmt: skip
+
+
+def _write_or_print(output: str | None, result: dict) -> None:
+    from .formats import write_json_atomic
+
+    if output:
+        write_json_atomic(output, result)
+    else:
+        sys.stdout.write(json.dumps(result) + "\n")
+
+
+def add_charuco_options(p: argparse.ArgumentParser, *, square: bool = False) -> None:
+    """``--board``, ``--dictionary``, ``--squares-x``, ``--squares-y``, ``--marker`` (and ``--square``)."""
+    p.add_argument("--board", choices=("chessboard", "charuco"), default="chessboard", help="board type")
+    p.add_argument("--dictionary", help="ChArUco: OpenCV ArUco dictionary, e.g. DICT_5X5_100")
+    p.add_argument("--squares-x", type=int, help="ChArUco: squares along the board's x (columns)")
+    p.add_argument("--squares-y", type=int, help="ChArUco: squares along the board's y (rows)")
+    p.add_argument("--marker", type=float, help="ChArUco: marker side, mm (smaller than --square)")
+    if square:
+        p.add_argument("--square", type=float, help="ChArUco: square side, mm")
+
+
 def _cmd_remeasure(args: argparse.Namespace) -> int:
-    from .formats import parse_robot, read_json, write_json_atomic
+    from .formats import parse_robot, read_json
     from .vision.camera import StereoCamera
     from .vision.detect import check_board
     from .vision.measure import remeasure_poses
@@ -200,6 +271,12 @@ def _cmd_remeasure(args: argparse.Namespace) -> int:
     if not isinstance(meas, dict) or not isinstance(meas.get("robot"), dict):
         raise InputError(f"{args.measurements}: not a measurement file with a robot description")
     robot = parse_robot(meas["robot"])
+    if robot.charuco is not None:
+        from .vision.charuco import remeasure_charuco_poses
+
+        camera = StereoCamera.load(args.stereo)
+        out, failed = remeasure_charuco_poses(meas, Path(args.measurements).parent, camera, robot.charuco)
+        return _finish_remeasure(args, meas, out, failed)
     if robot.pattern_rows is None or robot.pattern_cols is None:
         raise InputError(f"{args.measurements}: robot.pattern needs 'rows' and 'cols' to find the board in images")
     check_board(robot.pattern_rows, robot.pattern_cols)
@@ -208,6 +285,12 @@ def _cmd_remeasure(args: argparse.Namespace) -> int:
     out, failed = remeasure_poses(
         meas, base, camera, robot.pattern, robot.pattern_rows, robot.pattern_cols, detector=args.detector
     )
+    return _finish_remeasure(args, meas, out, failed)
+
+
+def _finish_remeasure(args: argparse.Namespace, meas: dict, out: dict, failed: dict[int, str]) -> int:
+    from .formats import write_json_atomic
+
     if len(out["poses"]) < 3:  # one line: how many failed, and the first reason
         first = next(iter(failed.items()), None)
         why = f" (pose {first[0]}: {first[1]})" if first else ""
@@ -265,9 +348,10 @@ def build_parser(extend=None) -> argparse.ArgumentParser:
     p.add_argument("--stereo", required=True, help="stereo camera file (OpenCV YAML, contract §4)")
     p.add_argument("--left", required=True, help="left image")
     p.add_argument("--right", required=True, help="right image")
-    p.add_argument("--rows", type=int, required=True, help="inner corners per column")
-    p.add_argument("--cols", type=int, required=True, help="inner corners per row")
+    p.add_argument("--rows", type=int, help="chessboard: inner corners per column")
+    p.add_argument("--cols", type=int, help="chessboard: inner corners per row")
     p.add_argument("--square", type=float, required=True, help="square size, mm")
+    add_charuco_options(p)
     p.add_argument("-o", "--output", help="output JSON (default: stdout)")
     p.add_argument("--detector", choices=("classic", "sb"), default="classic")
     p.add_argument("--pixel-sigma", type=float, help="corner noise in px (default: estimated from the pair)")
@@ -306,6 +390,12 @@ def build_parser(extend=None) -> argparse.ArgumentParser:
         help="also render each pose's stereo pair into this new or empty folder (with its stereo.yaml)",
     )
     p.add_argument("--stereo", help="stereo camera file for --images (default: the simulator's rig)")
+    add_charuco_options(p, square=True)
+    p.add_argument(
+        "--occlusion",
+        type=float,
+        help="ChArUco: fraction of poses whose board is partly covered (their points carry ids)",
+    )
     p.set_defaults(func=_cmd_simulate)
     if extend is not None:
         extend(sub)

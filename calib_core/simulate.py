@@ -48,6 +48,7 @@ class SimulationConfig:
     )
     view: ViewLimits = field(default_factory=ViewLimits)  # where poses are drawn (calib_core.workspace)
     write_noise_model: bool = False  # put the true σ's into the file (else the solver estimates them)
+    occlusion: float = 0.0  # ChArUco boards: probability that a pose's board is partly covered (a "hand")
 
 
 @dataclass
@@ -58,6 +59,7 @@ class SimulatedData:
     q_parallel: Array  # (P, 3)
     T_camera_platform: Array  # (P, 4, 4), true
     points_true: Array  # (P, N, 3), camera frame
+    occluders: list = field(default_factory=list)  # per pose: an occluder polygon (K, 2) board mm, or None
 
 
 def ray_noise(points: Array, lateral_mm: float, depth_mm: float, rng: np.random.Generator) -> Array:
@@ -91,6 +93,9 @@ def simulate(robot: HybridRobot, raw_robot: dict, cfg: SimulationConfig) -> Simu
         {"q_serial": a.tolist(), "q_parallel": b.tolist(), "points_camera": c.tolist()}
         for a, b, c in zip(q_s, q_p, noisy, strict=True)
     ]
+    occluders: list = [None] * len(poses)
+    if cfg.occlusion > 0:
+        occluders = _occlude(robot, poses, noisy, cfg)
     noise = NoiseModel(cfg.lateral_mm, cfg.depth_mm)
     meas = measurements_to_json(
         raw_robot,
@@ -108,4 +113,61 @@ def simulate(robot: HybridRobot, raw_robot: dict, cfg: SimulationConfig) -> Simu
         "seed": cfg.seed,
         "T_camera_platform": T.tolist(),
     }
-    return SimulatedData(meas, truth, q_s, q_p, T, pts)
+    if any(o is not None for o in occluders):
+        truth["occluders"] = [None if o is None else o.tolist() for o in occluders]
+    return SimulatedData(meas, truth, q_s, q_p, T, pts, occluders)
+
+
+def occluder_polygon(spec, rng: np.random.Generator) -> Array:
+    """A "hand" over a ChArUco board (:class:`calib_core.vision.charuco.CharucoSpec`): a quadrilateral
+    (4, 2) in board mm (platform frame, z = 0) reaching in from one random edge over 15–40 % of the
+    board, its inner edge slanted; it extends past the board's outline."""
+    hx, hy = spec.cols * spec.square_mm / 2, spec.rows * spec.square_mm / 2
+    side = int(rng.integers(4))
+    along, across = (hx, hy) if side < 2 else (hy, hx)  # half extents along and across the edge
+    depth = 2 * across * rng.uniform(0.15, 0.4, size=2)  # how far in, at either end of the edge
+    ends = np.array([-along - 5, along + 5])
+    inner = -across - 5 + np.array([depth[0] + 5, depth[1] + 5])
+    quad = np.array([[ends[0], -across - 5], [ends[1], -across - 5], [ends[1], inner[1]], [ends[0], inner[0]]])
+    if side % 2 == 1:  # from the +y (or +x) edge instead
+        quad[:, 1] *= -1
+    return quad if side < 2 else quad[:, ::-1].copy()
+
+
+def hidden_by(spec, polygon: Array, margin_mm: float) -> Array:
+    """(N,) bool: the board's corners inside ``polygon`` or within ``margin_mm`` of it (board mm)."""
+    import cv2
+
+    pts = spec.points()[:, :2]
+    poly = np.asarray(polygon, np.float32).reshape(-1, 1, 2)
+    d = np.array([cv2.pointPolygonTest(poly, (float(x), float(y)), True) for x, y in pts])
+    return d > -margin_mm
+
+
+def _occlude(robot: HybridRobot, poses: list[dict], noisy: Array, cfg: SimulationConfig) -> list:
+    """Cover part of the board in a fraction ``cfg.occlusion`` of the poses: their points become the
+    corners left visible, with ``ids`` (contract §7). Its own random stream: the rest of the data set
+    is the one without occlusion."""
+    from .vision.charuco import corner_set_problem
+
+    spec = robot.charuco
+    if spec is None:
+        raise InputError("occlusion needs a ChArUco board (its corners are identified by id)")
+    if not 0 <= cfg.occlusion <= 1:
+        raise InputError(f"occlusion is a probability, got {cfg.occlusion}")
+    rng = np.random.default_rng([cfg.seed, 0x0CC1])
+    out: list = []
+    for i, pose in enumerate(poses):
+        if rng.uniform() >= cfg.occlusion:
+            out.append(None)
+            continue
+        poly = occluder_polygon(spec, rng)
+        # A corner next to the occluder loses its marker neighbours: count it hidden (half a square).
+        keep = np.flatnonzero(~hidden_by(spec, poly, 0.5 * spec.square_mm))
+        if corner_set_problem(spec, keep):
+            out.append(None)
+            continue
+        pose["points_camera"] = noisy[i][keep].tolist()
+        pose["ids"] = keep.tolist()
+        out.append(poly)
+    return out
