@@ -25,11 +25,22 @@ def _settings(args: argparse.Namespace):
             overrides[key] = Path(v) if key in ("data_dir", "db") else v
     if getattr(args, "sim", False):
         overrides["sim"] = True
+    if getattr(args, "board", None) is not None:  # serve --board charuco ...: the platform's board
+        from calib_core.cli import charuco_from_options
+
+        spec = charuco_from_options(args)
+        if spec is not None:
+            overrides["pattern"] = spec.to_json()
     try:
-        return Settings(**overrides)
+        settings = Settings(**overrides)
     except ValidationError as exc:  # one line: the first offending setting and why
         e = exc.errors()[0]
         raise InputError(f"bad setting {'.'.join(map(str, e['loc']))}: {e['msg']}") from None
+    if settings.pattern is not None:  # HYBRIDCAL_PATTERN or --board: refused here, in one line, not at start-up
+        from calib_core.formats import default_robot_description, parse_robot
+
+        parse_robot({**default_robot_description(), "pattern": settings.pattern})
+    return settings
 
 
 # For requests in flight; then the lifespan's stop: ticks 0.5 s, tracking 1 s, viewer 1 s at worst: under 5 s.
@@ -199,6 +210,9 @@ def add_service_commands(sub) -> None:
     p.add_argument("--database-url", help="SQLAlchemy URL instead of --db, e.g. postgresql+psycopg://…")
     p.add_argument("--sim", action="store_true", help="simulated robot, camera and handles")
     p.add_argument("--create-tokens", action="store_true", help="print a new token for every role first")
+    from calib_core.cli import add_charuco_options
+
+    add_charuco_options(p, square=True)  # --board charuco --dictionary D --squares-x C --squares-y R ...
     p.set_defaults(func=_cmd_serve)
 
     p = sub.add_parser("token", help="API tokens")

@@ -144,11 +144,14 @@ class SimulatedImages:
     robot standing still costs only the rendering (fresh noise on the same board)."""
 
     def __init__(self, model: HybridRobot, T_a: Array, T_b: Array, camera: StereoCamera, *, seed: int):
-        from calib_core.vision.render import LiveRenderer
+        from calib_core.vision.render import LiveRenderer, charuco_texture
 
         self.model, self.T_a, self.T_b, self.camera = model, T_a, T_b, camera
         square = float(np.linalg.norm(model.pattern[1] - model.pattern[0]))  # row-major grid
-        self._renderer = LiveRenderer(camera, model.pattern_rows, model.pattern_cols, square, seed=seed)
+        texture = None if model.charuco is None else charuco_texture(model.charuco)  # else the chessboard
+        self._renderer = LiveRenderer(
+            camera, model.pattern_rows, model.pattern_cols, square, seed=seed, texture=texture
+        )
         self._view = IN_IMAGES.seen_by(camera)
         w, h = camera.image_size
         self._blank = np.full((h, w), 40, np.uint8)

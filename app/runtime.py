@@ -48,7 +48,7 @@ from app.supervisor import (
     SupervisorConfig,
 )
 from app.tracking_worker import TrackingProcess, WorkerSpec, prioritise_this_thread
-from calib_core.formats import default_robot, default_robot_description, mean_position_error_mm
+from calib_core.formats import default_robot, default_robot_description, mean_position_error_mm, parse_robot
 from calib_core.robot import HybridRobot
 from calib_core.vision.tracking import TrackedPose
 
@@ -67,7 +67,9 @@ class Runtime:
         self.settings, self.hub, self.audit_store = settings, hub, audit_store
         self.robot_id = settings.robot_id
         self.robot_description = default_robot_description()
-        self.robot: HybridRobot = default_robot()
+        if settings.pattern is not None:  # another board on the shipped robot's platform (e.g. ChArUco)
+            self.robot_description = {**self.robot_description, "pattern": settings.pattern}
+        self.robot: HybridRobot = parse_robot(self.robot_description) if settings.pattern else default_robot()
         T_a_true, T_b_true = simulator_truth()
         self.stepped = settings.sim and settings.clock == "stepped"
         self.clock: Callable[[], float] = SteppedClock() if self.stepped else time.monotonic

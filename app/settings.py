@@ -6,7 +6,7 @@ Everything binds to loopback by default; CORS is closed unless origins are liste
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -23,6 +23,11 @@ class Settings(BaseSettings):
     database_url: str | None = None  # e.g. postgresql+psycopg://user:pw@db/hybridcal (wins over db)
     sim: bool = False
     robot_id: str = "or-1"
+    # The board on the platform (contract §1/§7 ``pattern``, e.g. a ChArUco board's
+    # {"type": "charuco", "dictionary": "DICT_5X5_100", "rows": 8, "cols": 11, "square_mm": 8,
+    # "marker_mm": 6}); None: the shipped robot's chessboard. The simulator renders it, captures
+    # and tracking measure it, and new sessions' robot description carries it.
+    pattern: dict[str, Any] | None = None
     tick_hz: float = Field(50.0, gt=0, le=1000)  # supervisor tick rate
     # "stepped" (--sim only; the in-process tests): the simulator's robot, camera, tracking and
     # supervisor advance together in fixed steps of their own clock, so no pose can go stale

@@ -18,7 +18,8 @@ import time
 from collections.abc import Callable
 
 from calib_core.robot import HybridRobot
-from calib_core.vision.tracking import TrackedPose, Tracker
+from calib_core.vision.charuco import tracker_for
+from calib_core.vision.tracking import TrackedPose
 
 
 class SteppedClock:
@@ -46,7 +47,7 @@ class InProcessTracking:
 
     def __init__(self, camera, robot: HybridRobot, on_pose: Callable[[TrackedPose], None]):
         self.camera, self.on_pose = camera, on_pose
-        self.tracker = Tracker(camera.camera, robot.pattern, robot.pattern_rows, robot.pattern_cols)
+        self.tracker = tracker_for(camera.camera, robot)  # the chessboard's Tracker, or ChArUco's
         self.frame_seconds: list[float] = []  # recent processing times (real s), for the status endpoint
         self.ended = False
 

@@ -107,12 +107,13 @@ def _worker(spec: WorkerSpec, parent: int, joints, alive, poses, control) -> Non
     from app.hardware import SimulatedImages
     from calib_core.formats import parse_robot
     from calib_core.vision.camera import default_stereo_camera
-    from calib_core.vision.tracking import StereoFrame, Tracker
+    from calib_core.vision.charuco import tracker_for
+    from calib_core.vision.tracking import StereoFrame
 
     robot = parse_robot(spec.robot_description)
     camera = default_stereo_camera()
     images = SimulatedImages(robot, np.asarray(spec.T_a), np.asarray(spec.T_b), camera, seed=11)
-    tracker = Tracker(camera, robot.pattern, robot.pattern_rows, robot.pattern_cols)
+    tracker = tracker_for(camera, robot)  # the chessboard's Tracker, or ChArUco's
     period = 1.0 / spec.rate_hz
     q = _read_joints(joints)  # published before the spawn
     if q is None:

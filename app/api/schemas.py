@@ -24,6 +24,7 @@ Vec3 = Annotated[list[Number], Field(min_length=3, max_length=3)]
 Mat3 = Annotated[list[Vec3], Field(min_length=3, max_length=3)]
 Row4 = Annotated[list[Number], Field(min_length=4, max_length=4)]
 Mat4 = Annotated[list[Row4], Field(min_length=4, max_length=4)]
+PointId = Annotated[int, Field(strict=True, ge=0, lt=MAX_POINTS)]  # a pattern point's index
 
 
 class Strict(BaseModel):
@@ -55,6 +56,7 @@ class PoseIn(Strict):
     T_camera_platform: Mat4 | None = None
     ordered: Annotated[bool, Field(strict=True)] = True
     images: Images | None = None
+    ids: Annotated[list[PointId], Field(min_length=3, max_length=MAX_POINTS)] | None = None  # contract §7
 
 
 class PosePatch(Strict):
@@ -325,6 +327,7 @@ class PoseOut(Out):
     T_camera_platform: Matrix4 | None = None
     ordered: bool | None = None
     images: dict[str, str] | None = None
+    ids: list[int] | None = None  # contract §7: the pattern point of each row of points_camera
 
 
 class CaptureMeasurementOut(Out):

@@ -25,6 +25,7 @@ from app.numbers import finite_or_none
 from app.runtime import Runtime
 from app.supervisor import Mode
 from calib_core.errors import InputError
+from calib_core.vision.charuco import measure_charuco_pair
 from calib_core.vision.measure import MeasurementError, measure_pair
 from calib_core.vision.tracking import StereoFrame
 
@@ -141,9 +142,12 @@ class CaptureService:
         """Measure a grabbed stereo pair, keep its images, store the pose."""
         robot = self.sessions.robot(session_id)
         try:
-            m = measure_pair(
-                self.runtime.stereo, frame.left, frame.right, robot.pattern_rows, robot.pattern_cols, robot.pattern
-            )
+            if robot.charuco is not None:  # corners by id: a partly covered board still gives a pose
+                m = measure_charuco_pair(self.runtime.stereo, frame.left, frame.right, robot.charuco)
+            else:
+                m = measure_pair(
+                    self.runtime.stereo, frame.left, frame.right, robot.pattern_rows, robot.pattern_cols, robot.pattern
+                )
         except MeasurementError as exc:  # the request was fine: the camera did not see a usable board
             raise BoardNotMeasured(f"the stereo pair at this pose gives no board: {exc}") from None
         images = self._save_images(session_id, frame)
@@ -154,6 +158,8 @@ class CaptureService:
             "points_covariance": m.covariance.tolist(),
             "images": images,
         }
+        if getattr(m, "ids", None) is not None:
+            pose["ids"] = m.ids.tolist()
         stored = self.sessions.add_pose(session_id, pose, source="capture")
         stored["measurement"] = {
             "T_camera_pattern": m.T_camera_pattern.tolist(),

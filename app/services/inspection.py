@@ -29,6 +29,8 @@ def corners_of(robot: HybridRobot, pose: dict, T_a: np.ndarray, T_b: np.ndarray)
     if pose.get("points_camera") is None:
         return robot.pattern_in_camera(np.asarray(pose["T_camera_platform"], float)), predicted
     measured = np.asarray(pose["points_camera"], float)
+    if pose.get("ids") is not None:  # the corners seen of a partly covered board (contract §7)
+        return measured, predicted[np.asarray(pose["ids"], int)]
     if not pose.get("ordered", True):
         cost = np.linalg.norm(measured[:, None, :] - predicted[None, :, :], axis=2)
         rows, cols = linear_sum_assignment(cost)  # rectangular: every measured point gets a corner

@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 
 from calib_core.robot import HybridRobot
+from calib_core.vision.charuco import detect_charuco
 from calib_core.vision.detect import detect_board
 
 JPEG_QUALITY = 80
@@ -24,12 +25,20 @@ def preview_jpeg(frame, robot: HybridRobot, width: int) -> tuple[bytes, dict[str
     rows, cols = robot.pattern_rows, robot.pattern_cols
     tiles, status = [], {}
     for side, image in (("left", frame.left), ("right", frame.right)):
-        det = detect_board(image, rows, cols)
-        status[side] = (det.status, det.reason)
+        if robot.charuco is not None:  # the ChArUco detector a capture uses; corners drawn with their ids
+            det = detect_charuco(image, robot.charuco)
+            extra = f"{len(det.ids)} corners" if det.ok else ""
+            status[side] = (det.status, det.reason or extra)
+        else:
+            det = detect_board(image, rows, cols)
+            status[side] = (det.status, det.reason)
         scale = width / image.shape[1]
         tile = cv2.resize(image, (width, round(image.shape[0] * scale)), interpolation=cv2.INTER_AREA)
         tile = cv2.cvtColor(tile, cv2.COLOR_GRAY2BGR) if tile.ndim == 2 else tile
-        if det.ok:
+        if det.ok and robot.charuco is not None:
+            corners = (det.corners * scale).astype(np.float32).reshape(-1, 1, 2)
+            cv2.aruco.drawDetectedCornersCharuco(tile, corners, det.ids.astype(np.int32).reshape(-1, 1), (0, 200, 0))
+        elif det.ok:
             corners = (det.corners * scale).astype(np.float32).reshape(-1, 1, 2)
             cv2.drawChessboardCorners(tile, (cols, rows), corners, True)
         else:
@@ -40,3 +49,14 @@ def preview_jpeg(frame, robot: HybridRobot, width: int) -> tuple[bytes, dict[str
     if not ok:
         raise RuntimeError("JPEG encoding failed")
     return buf.tobytes(), status
+
+
+def board_label(robot: HybridRobot) -> str:
+    """The board the camera looks for, in words (the dashboard shows it): ``"ChArUco DICT_5X5_100,
+    8 x 11 squares of 8 mm, markers 6 mm"`` or ``"chessboard, 6 x 9 inner corners"``."""
+    c = robot.charuco
+    if c is not None:
+        return f"ChArUco {c.dictionary}, {c.rows} x {c.cols} squares of {c.square_mm:g} mm, markers {c.marker_mm:g} mm"
+    if robot.pattern_rows is None:
+        return f"{len(robot.pattern)} pattern points"
+    return f"chessboard, {robot.pattern_rows} x {robot.pattern_cols} inner corners"

@@ -32,7 +32,16 @@ from calib_core.identification import calibrate
 from calib_core.robot import HybridRobot
 from calib_core.simulate import SimulationConfig
 
-POSE_FIELDS = ("q_serial", "q_parallel", "points_camera", "points_covariance", "T_camera_platform", "ordered", "images")
+POSE_FIELDS = (
+    "q_serial",
+    "q_parallel",
+    "points_camera",
+    "points_covariance",
+    "T_camera_platform",
+    "ordered",
+    "images",
+    "ids",  # contract §7: the pattern point of each row of points_camera (a partly seen ChArUco board)
+)
 LIST_FIELDS = ("q_serial", "q_parallel", "ordered", "images")  # what a pose listing without ``full`` carries
 MAX_ID = 2**62  # SQLite integers are 64-bit: an index beyond cannot be stored, so it is simply unknown
 QUICK_ESTIMATE_POSES = 6  # from this many poses on, a quick solve beats the nominal values

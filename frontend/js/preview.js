@@ -29,6 +29,8 @@ async function refreshPreview() {
     const parse = (h) => (h || "missing").split(";")[0];
     S.board = { left: parse(r.headers.get("X-Board-Left")), right: parse(r.headers.get("X-Board-Right")) };
     const ok = S.board.left === "ok" && S.board.right === "ok";
+    // Which board the camera looks for (a chessboard, or a ChArUco board measured by corner ids).
+    $("#board-type").textContent = r.headers.get("X-Board-Type") || "—";
     const st = $("#board-status");
     st.textContent = ok
       ? "The board is seen in both images: ready to capture."

@@ -11,7 +11,7 @@ from starlette.concurrency import run_in_threadpool
 from app.api.deps import CanRead, RuntimeDep
 from app.api.schemas import RobotOut, ToolOut, TrackingOut
 from app.errors import CameraUnavailable
-from app.services.preview import preview_jpeg
+from app.services.preview import board_label, preview_jpeg
 
 router = APIRouter(tags=["robot"])
 
@@ -46,4 +46,5 @@ async def camera_preview(rt: RuntimeDep, _: CanRead, width: Annotated[int, Query
         raise CameraUnavailable("the camera delivers no frames")
     jpeg, status = await run_in_threadpool(preview_jpeg, frame, rt.robot, width)
     headers = {f"X-Board-{side.title()}": f"{st}; {why}".strip("; ") for side, (st, why) in status.items()}
+    headers["X-Board-Type"] = board_label(rt.robot)  # which board the camera looks for (chessboard, ChArUco)
     return Response(jpeg, media_type="image/jpeg", headers=headers | {"Cache-Control": "no-store"})
