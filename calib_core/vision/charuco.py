@@ -96,7 +96,14 @@ class CharucoSpec:
 @lru_cache(maxsize=16)
 def _board(dictionary: str, rows: int, cols: int, square: float, marker: float) -> cv2.aruco.CharucoBoard:
     d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary))
-    board = cv2.aruco.CharucoBoard((cols, rows), square, marker, d)
+    # OpenCV logs a warning to stderr when the white rim around a marker is thin; the contract only
+    # asks 0 < marker < square, and a CLI error must stay one line: keep OpenCV quiet here.
+    level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
+    try:
+        board = cv2.aruco.CharucoBoard((cols, rows), square, marker, d)
+    finally:
+        cv2.utils.logging.setLogLevel(level)
     board.setLegacyPattern(False)
     return board
 
@@ -285,7 +292,16 @@ def measure_charuco_pair(
     why = corner_set_problem(spec, ids, min_corners=min_corners)
     if why:
         raise MeasurementError(f"corners seen in both images: {why.replace('found', 'in common')}", "not_found")
-    m = measure_detections(camera, spec.points()[ids], lp, rp, pixel_sigma=pixel_sigma, refine=refine)
+    try:
+        m = measure_detections(camera, spec.points()[ids], lp, rp, pixel_sigma=pixel_sigma, refine=refine)
+    except MeasurementError as exc:
+        if "shape" not in str(exc):
+            raise
+        # Found by id, the corners are the board's: a board of another size than the options say
+        # is the likelier cause than the stereo calibration.
+        raise MeasurementError(
+            f"{exc}, or the board's squares are not {spec.square_mm:g} mm (check the square size)", exc.status
+        ) from None
     return CharucoMeasurement(**{f.name: getattr(m, f.name) for f in fields(m)}, ids=ids)
 
 

@@ -154,7 +154,7 @@ def test_a_board_that_does_not_match_the_options_is_refused(stereo):
     with pytest.raises(MeasurementError, match="no ChArUco markers"):
         measure_charuco_pair(stereo, left, right, other)
     wrong_size = check_charuco("DICT_5X5_100", 7, 10, 10.0, 7.5)  # right board, wrong square size
-    with pytest.raises(MeasurementError):
+    with pytest.raises(MeasurementError, match="the board's squares are not 10 mm"):
         measure_charuco_pair(stereo, left, right, wrong_size)
 
 
