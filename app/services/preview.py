@@ -37,7 +37,7 @@ def preview_jpeg(frame, robot: HybridRobot, width: int) -> tuple[bytes, dict[str
         tile = cv2.cvtColor(tile, cv2.COLOR_GRAY2BGR) if tile.ndim == 2 else tile
         if det.ok and robot.charuco is not None:
             corners = (det.corners * scale).astype(np.float32).reshape(-1, 1, 2)
-            cv2.aruco.drawDetectedCornersCharuco(tile, corners, det.ids.astype(np.int32).reshape(-1, 1), (0, 200, 0))
+            cv2.aruco.drawDetectedCornersCharuco(tile, corners, None, (0, 200, 0))  # no id labels: legible
         elif det.ok:
             corners = (det.corners * scale).astype(np.float32).reshape(-1, 1, 2)
             cv2.drawChessboardCorners(tile, (cols, rows), corners, True)
