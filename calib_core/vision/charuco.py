@@ -44,6 +44,10 @@ pose has 6 degrees of freedom and 6 points leave redundancy for the fit's checks
 
 DEFAULT_DICTIONARY = "DICT_5X5_100"
 
+PREDICTED_FRAMES = 10
+"""Tracking: frames in a row followed by refining the last corners in place before the markers are
+detected again (a third of a second at 30 Hz)."""
+
 
 def dictionary_names() -> tuple[str, ...]:
     """The predefined ArUco dictionaries of this OpenCV (``DICT_4X4_50`` …), each name once."""
@@ -225,21 +229,37 @@ def _refine(gray: np.ndarray, px: Array, ids: Array, spec: CharucoSpec) -> Array
     edge pulls the saddle. The scale (px per mm) is taken from the corners' own spacing."""
     if len(px) < 2:
         return px
-    P = spec.points()[ids, :2]
-    # px per mm near each corner: its nearest detected neighbour's image distance over the board's.
-    d_img = np.linalg.norm(px[:, None] - px[None], axis=2)
-    d_brd = np.linalg.norm(P[:, None] - P[None], axis=2)
-    np.fill_diagonal(d_brd, np.inf)
-    nearest = np.argmin(d_brd, axis=1)
-    scale = d_img[np.arange(len(px)), nearest] / d_brd[np.arange(len(px)), nearest]
-    gap_px = 0.5 * (spec.square_mm - spec.marker_mm) * float(np.percentile(scale, 10))
-    win = int(np.clip(np.floor(0.9 * gap_px), 2, 11))
+    win, _ = _window(px, ids, spec)
     crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 1e-3)
     out = cv2.cornerSubPix(gray, px.astype(np.float32).reshape(-1, 1, 2), (win, win), (-1, -1), crit)
     out = out.reshape(-1, 2).astype(np.float64)
     # A corner that slid further than the window (onto a marker edge) keeps OpenCV's position.
     moved = np.linalg.norm(out - px, axis=1)
     return np.where((moved <= win)[:, None], out, px)
+
+
+def _window(px: Array, ids: Array, spec: CharucoSpec) -> tuple[int, float]:
+    """``(cornerSubPix half-window, smallest square in px)`` for corners ``px`` (M ≥ 2, 2) of ids
+    ``ids``: the window fits inside the gap between a corner and its markers on the most
+    compressed part of the board (10th percentile of the local px per mm)."""
+    P = _points(spec)[ids, :2]
+    # px per mm near each corner: its nearest detected neighbour's image distance over the board's.
+    d_img = np.linalg.norm(px[:, None] - px[None], axis=2)
+    d_brd = np.linalg.norm(P[:, None] - P[None], axis=2)
+    np.fill_diagonal(d_brd, np.inf)
+    nearest = np.argmin(d_brd, axis=1)
+    rows = np.arange(len(px))
+    scale = float(np.percentile(d_img[rows, nearest] / d_brd[rows, nearest], 10))
+    gap_px = 0.5 * (spec.square_mm - spec.marker_mm) * scale
+    return int(np.clip(np.floor(0.9 * gap_px), 2, 11)), spec.square_mm * scale
+
+
+@lru_cache(maxsize=16)
+def _points(spec: CharucoSpec) -> Array:
+    """:meth:`CharucoSpec.points`, cached (read-only): the tracker needs it every frame."""
+    out = spec.points()
+    out.setflags(write=False)
+    return out
 
 
 # ------------------------------------------------------------------------------ stereo
@@ -346,10 +366,13 @@ class CharucoTracker:
     def __init__(self, camera: StereoCamera, spec: CharucoSpec, *, pixel_sigma: float | None = None,
                  refine: bool = False):  # fmt: skip
         self.camera, self.spec, self.pixel_sigma, self.refine = camera, spec, pixel_sigma, refine
-        self._last: tuple[Array, Array] | None = None  # left, right px of the last board
+        self._last: tuple[Array, Array, Array] | None = None  # ids, left px, right px of the last board
+        self._motion: tuple[Array, Array] | None = None  # left, right px moved between the last two frames
+        self._predicted_run = 0  # frames in a row tracked by prediction alone
 
     def reset(self) -> None:
-        self._last = None
+        self._last = self._motion = None
+        self._predicted_run = 0
 
     def _detect(self, image: np.ndarray, roi) -> CharucoDetection:
         if roi is None:
@@ -358,37 +381,88 @@ class CharucoTracker:
         det = detect_charuco(image[y : y + h, x : x + w], self.spec)
         return CharucoDetection(det.status, det.ids, det.corners + (x, y), det.reason, det.markers)
 
+    def _predicted(self, frame) -> tuple[Array, Array, Array] | None:
+        """The last corners moved on by the last motion and refined in place (``cornerSubPix``,
+        ~1 ms instead of ~10–50 ms of marker detection), or None when a corner moved more than a
+        quarter of a square from its prediction or left the image. The markers are detected again
+        every :data:`PREDICTED_FRAMES` frames, so corners a hand uncovers come back and corners it
+        covers are dropped (the epipolar and shape checks of the measurement catch one that slid)."""
+        if self._last is None or self._predicted_run >= PREDICTED_FRAMES:
+            return None
+        ids, lp, rp = self._last
+        motion = self._motion if self._motion is not None else (0.0, 0.0)
+        w, h = self.camera.image_size
+        m = BORDER_MARGIN_PX
+        out = []
+        for img, prev, step in ((frame.left, lp, motion[0]), (frame.right, rp, motion[1])):
+            guess = prev + step
+            if not _inside(guess, w, h, m):  # cornerSubPix refuses (raises on) a start outside the image
+                return None
+            gray = as_gray(img)
+            win, square_px = _window(prev, ids, self.spec)
+            crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 1e-3)
+            # cornerSubPix keeps its start when the saddle lies outside its window, so first catch up
+            # with a window of 0.4 squares (marker edges inside it pull a little), then refine inside
+            # the markers' gap as detection does.
+            big = int(np.clip(0.4 * square_px, win, 11))
+            start = guess.astype(np.float32).reshape(-1, 1, 2)
+            near = cv2.cornerSubPix(gray, start.copy(), (big, big), (-1, -1), crit)
+            if np.any(np.all(near == start, axis=2)):  # not a single step taken: no saddle in reach
+                return None
+            ref = cv2.cornerSubPix(gray, near, (win, win), (-1, -1), crit).reshape(-1, 2).astype(np.float64)
+            moved = np.linalg.norm(ref - guess, axis=1)
+            if moved.max() > square_px / 4 or not _inside(ref, w, h, m):
+                return None
+            out.append(ref)
+        return ids, out[0], out[1]
+
+    def _detected(self, frame, rois) -> tuple[Array, Array, Array]:
+        dl = self._detect(frame.left, None if rois is None else rois[0])
+        dr = self._detect(frame.right, None if rois is None else rois[1]) if dl.ok else dl
+        if not (dl.ok and dr.ok):
+            side, bad = ("right", dr) if dl.ok else ("left", dl)
+            raise MeasurementError(f"{side} image: {bad.reason}", bad.status)
+        return match_detections(dl, dr)
+
     def process(self, frame):
+        """The platform pose in one frame (a :class:`~.tracking.TrackedPose`), or why there is none."""
         from .detect import board_roi
         from .tracking import TrackedPose
 
-        attempts = [None]
+        attempts: list[tuple[str, object]] = []
+        pred = self._predicted(frame)
+        if pred is not None:
+            attempts.append(("predicted", pred))
         if self._last is not None:
             size = self.camera.image_size
-            attempts.insert(0, (board_roi(self._last[0], size), board_roi(self._last[1], size)))
+            attempts.append(("window", (board_roi(self._last[1], size), board_roi(self._last[2], size))))
+        attempts.append(("full", None))
         status, reason = "not_found", "no ChArUco board was found"
-        for rois in attempts:
+        for method, what in attempts:
             try:
-                dl = self._detect(frame.left, None if rois is None else rois[0])
-                dr = self._detect(frame.right, None if rois is None else rois[1]) if dl.ok else dl
-                if not (dl.ok and dr.ok):
-                    side, bad = ("right", dr) if dl.ok else ("left", dl)
-                    raise MeasurementError(f"{side} image: {bad.reason}", bad.status)
-                ids, lp, rp = match_detections(dl, dr)
+                ids, lp, rp = what if method == "predicted" else self._detected(frame, what)
                 why = corner_set_problem(self.spec, ids)
                 if why:
                     raise MeasurementError(f"corners seen in both images: {why}", "not_found")
                 m = measure_detections(
-                    self.camera, self.spec.points()[ids], lp, rp, pixel_sigma=self.pixel_sigma, refine=self.refine
+                    self.camera, _points(self.spec)[ids], lp, rp, pixel_sigma=self.pixel_sigma, refine=self.refine
                 )
             except MeasurementError as exc:
                 status, reason = exc.status, str(exc)
                 continue
-            self._last = (lp, rp)
-            method = "full" if rois is None else "window"
+            same = self._last is not None and np.array_equal(self._last[0], ids)
+            self._motion = (lp - self._last[1], rp - self._last[2]) if same else None
+            self._last = (ids, lp, rp)
+            self._predicted_run = self._predicted_run + 1 if method == "predicted" else 0
             return TrackedPose(frame.timestamp, True, m.T_camera_pattern, m.pose_covariance, "ok", "", method)
-        self._last = None
+        self.reset()
         return TrackedPose(frame.timestamp, False, status=status, reason=reason)
+
+
+def _inside(px: Array, w: int, h: int, margin: float) -> bool:
+    """Every pixel (N, 2) at least ``margin`` inside a ``w`` × ``h`` image."""
+    (x0, y0), (x1, y1) = px.min(axis=0), px.max(axis=0)
+    return bool(x0 >= margin and y0 >= margin and x1 <= w - 1 - margin and y1 <= h - 1 - margin)
 
 
 def tracker_for(camera: StereoCamera, robot, **options):

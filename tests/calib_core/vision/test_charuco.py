@@ -16,6 +16,7 @@ import pytest
 from calib_core.errors import InputError
 from calib_core.vision.charuco import (
     MIN_CORNERS,
+    PREDICTED_FRAMES,
     CharucoSpec,
     CharucoTracker,
     check_charuco,
@@ -159,20 +160,37 @@ def test_a_board_that_does_not_match_the_options_is_refused(stereo):
 
 
 def test_the_tracker_follows_the_board_and_loses_it_when_it_leaves(stereo):
+    """A board moving 1 mm a frame is followed by refining the last corners in place
+    (``predicted``), with the markers detected again every PREDICTED_FRAMES frames; a jump falls
+    back to detection; an empty frame loses it."""
     tracker = CharucoTracker(stereo, SPEC)
     rng = np.random.default_rng(4)
-    got = []
-    for t, T in enumerate(POSES[:3]):
+    trajectory = [POSES[1] @ _shift(k, -0.5 * k) for k in range(PREDICTED_FRAMES + 3)] + [POSES[2]]
+    methods = []
+    for t, T in enumerate(trajectory):
         left, right = _render(stereo, T, rng=rng)
         tp = tracker.process(StereoFrame(left, right, float(t)))
-        assert tp.valid, tp.reason
+        assert tp.valid, (t, tp.reason)
         dt, dR = pose_error(tp.T_camera_platform, T)
-        assert dt < 1.0 and dR < 3e-3
-        got.append(tp.method)
-    assert got[0] == "full"
+        assert dt < 1.0 and dR < 3e-3, (t, tp.method, dt, dR)
+        methods.append(tp.method)
+    assert methods[0] == "full"
+    assert methods[1 : PREDICTED_FRAMES + 1] == ["predicted"] * PREDICTED_FRAMES, methods
+    assert methods[PREDICTED_FRAMES + 1] == "window", methods  # the markers again, around the last board
+    assert methods[-1] in ("window", "full"), methods  # a jump: no prediction
+    # Half the board out of the image: predicted corners outside it are not refined (cornerSubPix
+    # would raise), the rest of the board is still measured or the frame is refused, never a crash.
+    tp = tracker.process(StereoFrame(*_render(stereo, POSES[2] @ _shift(-260, 0), rng=rng), 50.0))
+    assert tp.method != "predicted"
     blank = np.full((stereo.image_size[1], stereo.image_size[0]), 60, np.uint8)
-    tp = tracker.process(StereoFrame(blank, blank.copy(), 9.0))
+    tp = tracker.process(StereoFrame(blank, blank.copy(), 99.0))
     assert not tp.valid and tp.status == "not_found"
+
+
+def _shift(x_mm: float, y_mm: float) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, 3] = [x_mm, y_mm, 0.0]
+    return T
 
 
 # --------------------------------------------------------------------------- options
