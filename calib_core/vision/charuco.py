@@ -118,7 +118,7 @@ def check_charuco(dictionary: object, rows: object, cols: object, square_mm: obj
     the CLI options) and what to do."""
     w = f"{where}: " if where else ""
     names = dictionary_names()
-    if not isinstance(dictionary, str) or dictionary not in names:
+    if not (isinstance(dictionary, str) and dictionary.startswith("DICT_") and hasattr(cv2.aruco, dictionary)):
         raise InputError(
             f"{w}unknown ArUco dictionary {dictionary!r}: use an OpenCV name such as {DEFAULT_DICTIONARY} "
             f"(one of {', '.join(names)})"

@@ -198,6 +198,7 @@ def _shift(x_mm: float, y_mm: float) -> np.ndarray:
     ("args", "message"),
     [
         (("DICT_9X9_1", 7, 10, 12.0, 9.0), "unknown ArUco dictionary"),
+        (("getPredefinedDictionary", 7, 10, 12.0, 9.0), "unknown ArUco dictionary"),
         ((None, 7, 10, 12.0, 9.0), "unknown ArUco dictionary"),
         (("DICT_5X5_100", 7, 10, 12.0, 12.0), "must be smaller than square_mm"),
         (("DICT_5X5_100", 7, 10, 12.0, 14.0), "must be smaller than square_mm"),
@@ -212,6 +213,11 @@ def test_bad_board_options_are_refused_in_one_line(args, message):
     with pytest.raises(InputError, match=message) as info:
         check_charuco(*args, where="robot.pattern")
     assert "\n" not in str(info.value) and str(info.value).startswith("robot.pattern: ")
+
+
+def test_opencv_s_own_dictionary_names_are_accepted():
+    assert check_charuco("DICT_APRILTAG_36h11", 7, 10, 12.0, 9.0).dictionary == "DICT_APRILTAG_36h11"
+    assert check_charuco("DICT_ARUCO_ORIGINAL", 7, 10, 12.0, 9.0).board() is not None
 
 
 def test_corner_sets_that_cannot_give_a_pose_are_named():

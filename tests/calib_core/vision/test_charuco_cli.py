@@ -114,6 +114,10 @@ BAD = {
         "--dictionary describes a ChArUco board: add --board charuco",
     ),
     "occlusion on a chessboard": (["simulate", "-o", "X.json", "--occlusion", "0.5"], "add --board charuco"),
+    "serve with a bad board": (
+        ["serve", "--sim", "--port", "18799", "--viewer-port", "0", "--data-dir", "srv", *_with("--marker", "30")],
+        "--board charuco: marker_mm (30.0) must be smaller than square_mm (24.0)",
+    ),
 }
 
 
@@ -130,4 +134,4 @@ def test_bad_charuco_input_ends_in_one_line_and_writes_nothing(bad_runs, charuco
     assert BAD[case][1] in line, line
     assert bad_runs[case].returncode == 2
     assert bad_runs[case].stdout == ""
-    assert not (charuco_set["dir"] / "X.json").exists()
+    assert not (charuco_set["dir"] / "X.json").exists() and not (charuco_set["dir"] / "srv").exists()
