@@ -40,6 +40,8 @@ def _settings(args: argparse.Namespace):
         from calib_core.formats import default_robot_description, parse_robot
 
         parse_robot({**default_robot_description(), "pattern": settings.pattern})
+    if settings.sim_occluders and (settings.pattern or {}).get("type") != "charuco":
+        raise InputError("sim_occluders draw hands over a ChArUco board: configure one (--board charuco ...)")
     return settings
 
 

@@ -143,12 +143,13 @@ class SimulatedImages:
     a plain background elsewhere. The last joints' platform pose and visibility are kept, so a
     robot standing still costs only the rendering (fresh noise on the same board)."""
 
-    def __init__(self, model: HybridRobot, T_a: Array, T_b: Array, camera: StereoCamera, *, seed: int):
+    def __init__(self, model: HybridRobot, T_a: Array, T_b: Array, camera: StereoCamera, *, seed: int, occluders=()):
         from calib_core.vision.render import LiveRenderer, charuco_texture
 
         self.model, self.T_a, self.T_b, self.camera = model, T_a, T_b, camera
         square = float(np.linalg.norm(model.pattern[1] - model.pattern[0]))  # row-major grid
-        texture = None if model.charuco is None else charuco_texture(model.charuco)  # else the chessboard
+        # A ChArUco board, with the simulated hands over it (polygons, board mm); else the chessboard.
+        texture = None if model.charuco is None else charuco_texture(model.charuco, occluders=tuple(occluders))
         self._renderer = LiveRenderer(
             camera, model.pattern_rows, model.pattern_cols, square, seed=seed, texture=texture
         )
@@ -179,10 +180,11 @@ class SimulatedCamera:
         *,
         seed: int = 3,
         clock: Callable[[], float] = time.monotonic,
+        occluders=(),  # simulated hands over a ChArUco board: polygons (K, 2), board mm
     ):
         self.robot, self.clock = robot, clock
         self.camera = camera or default_stereo_camera()
-        self._images = SimulatedImages(robot.model, robot.T_a, robot.T_b, self.camera, seed=seed)
+        self._images = SimulatedImages(robot.model, robot.T_a, robot.T_b, self.camera, seed=seed, occluders=occluders)
         self._lock = threading.Lock()  # the renderer's generator is not thread-safe
         self.alive = True  # False: a dead camera (no frames)
 
@@ -217,10 +219,17 @@ class Hardware:
 
 
 def make_hardware(
-    robot: HybridRobot, *, sim: bool, T_a: Array, T_b: Array, clock: Callable[[], float] = time.monotonic
+    robot: HybridRobot,
+    *,
+    sim: bool,
+    T_a: Array,
+    T_b: Array,
+    clock: Callable[[], float] = time.monotonic,
+    occluders=(),
 ) -> Hardware:
     """The devices: the simulator with ``sim`` (``T_a``, ``T_b`` its truth); otherwise refuse (no
-    physical driver in this build)."""
+    physical driver in this build). ``occluders``: simulated hands over a ChArUco board (polygons,
+    board mm)."""
     if not sim:
         raise HardwareError(
             "no robot driver is configured: this build drives the simulated robot only (start with --sim)"
@@ -228,4 +237,5 @@ def make_hardware(
     if robot.pattern_rows is None or robot.pattern_cols is None:
         raise InputError("the robot description needs pattern rows and cols for the simulated camera")
     r = SimulatedRobot(robot, T_a, T_b)
-    return Hardware(r, SimulatedCamera(r, clock=clock), SimulatedHandles(clock=clock), simulated=True)
+    camera = SimulatedCamera(r, clock=clock, occluders=occluders)
+    return Hardware(r, camera, SimulatedHandles(clock=clock), simulated=True)

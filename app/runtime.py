@@ -73,8 +73,9 @@ class Runtime:
         T_a_true, T_b_true = simulator_truth()
         self.stepped = settings.sim and settings.clock == "stepped"
         self.clock: Callable[[], float] = SteppedClock() if self.stepped else time.monotonic
+        occluders = tuple(tuple(map(tuple, poly)) for poly in settings.sim_occluders)
         self.hardware: Hardware = make_hardware(
-            self.robot, sim=settings.sim, T_a=T_a_true, T_b=T_b_true, clock=self.clock
+            self.robot, sim=settings.sim, T_a=T_a_true, T_b=T_b_true, clock=self.clock, occluders=occluders
         )
         self.stereo = self.hardware.camera.camera
         self.last_track: TrackedPose | None = None
@@ -82,7 +83,7 @@ class Runtime:
             self._tracking = InProcessTracking(self.hardware.camera, self.robot, self._observe_track)
         else:
             spec = WorkerSpec(
-                self.robot_description, T_a_true.tolist(), T_b_true.tolist(), self.robot.serial.dof, TRACK_HZ
+                self.robot_description, T_a_true.tolist(), T_b_true.tolist(), self.robot.serial.dof, TRACK_HZ, occluders
             )
             self._tracking = TrackingProcess(spec, self._observe_track)
         self.audit_verification = None

@@ -6,7 +6,7 @@ Everything binds to loopback by default; CORS is closed unless origins are liste
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -28,6 +28,9 @@ class Settings(BaseSettings):
     # "marker_mm": 6}); None: the shipped robot's chessboard. The simulator renders it, captures
     # and tracking measure it, and new sessions' robot description carries it.
     pattern: dict[str, Any] | None = None
+    # Simulator only: "hands" over a ChArUco board, polygons [[x, y], ...] in board mm (platform
+    # frame), drawn on the board in both images, so captures and tracking see a partly covered board.
+    sim_occluders: list[list[Annotated[list[float], Field(min_length=2, max_length=2)]]] = []
     tick_hz: float = Field(50.0, gt=0, le=1000)  # supervisor tick rate
     # "stepped" (--sim only; the in-process tests): the simulator's robot, camera, tracking and
     # supervisor advance together in fixed steps of their own clock, so no pose can go stale

@@ -46,6 +46,7 @@ class WorkerSpec:
     T_b: list
     n_serial: int
     rate_hz: float
+    occluders: tuple = ()  # simulated hands over a ChArUco board (polygons, board mm), as the service's camera
 
 
 SAFETY_NICE = -5  # the tracking process and the service's safety threads: ahead of request work
@@ -112,7 +113,9 @@ def _worker(spec: WorkerSpec, parent: int, joints, alive, poses, control) -> Non
 
     robot = parse_robot(spec.robot_description)
     camera = default_stereo_camera()
-    images = SimulatedImages(robot, np.asarray(spec.T_a), np.asarray(spec.T_b), camera, seed=11)
+    images = SimulatedImages(
+        robot, np.asarray(spec.T_a), np.asarray(spec.T_b), camera, seed=11, occluders=spec.occluders
+    )
     tracker = tracker_for(camera, robot)  # the chessboard's Tracker, or ChArUco's
     period = 1.0 / spec.rate_hz
     q = _read_joints(joints)  # published before the spawn

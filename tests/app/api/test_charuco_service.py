@@ -51,6 +51,24 @@ def test_a_capture_measures_the_board_by_ids(service):
         service.to_standby()
 
 
+# A hand over the board's −x side (board mm): the columns of corners under it are not seen.
+HAND = [[-130, -100], [-30, -100], [-40, 100], [-130, 100]]
+
+
+def test_a_hand_over_the_board_leaves_a_measurable_pose_with_the_corners_seen(tmp_path):
+    with running_service(tmp_path, pattern=CHARUCO, sim_occluders=[HAND]) as svc:  # tracking fresh, or it fails
+        r = svc.get("/camera/preview")
+        assert r.headers["X-Board-Left"].startswith("ok; ") and r.headers["X-Board-Right"].startswith("ok; ")
+        sid = svc.post("/calibrations", role="technician").json()["id"]
+        assert svc.post("/mode", role="surgeon", json={"target": "calibrating"}).status_code == 200
+        r = svc.post(f"/calibrations/{sid}/capture", role="technician")
+        assert r.status_code == 201, r.text
+        ids = r.json()["ids"]
+        x = (np.asarray(ids) % 7 - 3) * 24.0  # the corners' x on the board (7 columns of 24 mm)
+        assert 6 <= len(ids) < 35 and x.min() > -40, ids  # nothing under the hand
+        svc.to_standby()
+
+
 def _partial_pose() -> dict:
     """A simulated pose of the shipped robot with only some corners, and their ids."""
     pose = simulated_poses(3)[0]
