@@ -48,7 +48,7 @@ from app.supervisor import (
     SupervisorConfig,
 )
 from app.tracking_worker import TrackingProcess, WorkerSpec, prioritise_this_thread
-from calib_core.formats import default_robot, default_robot_description, mean_position_error_mm
+from calib_core.formats import default_robot, default_robot_description, mean_position_error_mm, parse_robot
 from calib_core.robot import HybridRobot
 from calib_core.vision.tracking import TrackedPose
 
@@ -67,12 +67,15 @@ class Runtime:
         self.settings, self.hub, self.audit_store = settings, hub, audit_store
         self.robot_id = settings.robot_id
         self.robot_description = default_robot_description()
-        self.robot: HybridRobot = default_robot()
+        if settings.pattern is not None:  # another board on the shipped robot's platform (e.g. ChArUco)
+            self.robot_description = {**self.robot_description, "pattern": settings.pattern}
+        self.robot: HybridRobot = parse_robot(self.robot_description) if settings.pattern else default_robot()
         T_a_true, T_b_true = simulator_truth()
         self.stepped = settings.sim and settings.clock == "stepped"
         self.clock: Callable[[], float] = SteppedClock() if self.stepped else time.monotonic
+        occluders = tuple(tuple(map(tuple, poly)) for poly in settings.sim_occluders)
         self.hardware: Hardware = make_hardware(
-            self.robot, sim=settings.sim, T_a=T_a_true, T_b=T_b_true, clock=self.clock
+            self.robot, sim=settings.sim, T_a=T_a_true, T_b=T_b_true, clock=self.clock, occluders=occluders
         )
         self.stereo = self.hardware.camera.camera
         self.last_track: TrackedPose | None = None
@@ -80,7 +83,7 @@ class Runtime:
             self._tracking = InProcessTracking(self.hardware.camera, self.robot, self._observe_track)
         else:
             spec = WorkerSpec(
-                self.robot_description, T_a_true.tolist(), T_b_true.tolist(), self.robot.serial.dof, TRACK_HZ
+                self.robot_description, T_a_true.tolist(), T_b_true.tolist(), self.robot.serial.dof, TRACK_HZ, occluders
             )
             self._tracking = TrackingProcess(spec, self._observe_track)
         self.audit_verification = None

@@ -41,6 +41,7 @@ POSE_FIELDS = (
     "T_camera_platform",
     "ordered",
     "images",
+    "ids",  # contract §7: the pattern point of each row of points_camera (a partly seen ChArUco board)
 )
 # What a pose listing without ``full`` carries: where the robot was (joints or flange pose), ``ordered``, ``images``.
 LIST_FIELDS = ("q_serial", "q_parallel", "T_base_flange", "ordered", "images")
