@@ -1,16 +1,23 @@
 """Chessboard corners in one image, in the pattern's order, or a stated reason why not.
 
-Order rule (contract §1): corners come row-major (``rows`` × ``cols``), x along the columns, and
-point 0 is the board's −x, −y corner, whose neighbouring corner square is black. OpenCV returns
+Order rule (contract §1, §7): corners come row-major (``rows`` × ``cols``), x along the columns,
+and point 0 is the board's −x, −y corner, whose neighbouring corner square is black. OpenCV returns
 the grid starting at any corner; we fix it in two steps that never guess:
 
-1. Handedness: the board's printed side faces the platform's −z, so seen from the camera the
-   pattern's x and y axes keep the image's orientation (``dx × dy > 0`` with y down). A grid with
-   the opposite handedness is the same grid read mirrored: its columns are reversed.
-2. The half turn: the corner square beyond point 0 must be black and the one beyond the last
-   point white (true when one square count is even and the other odd, e.g. 7 × 10). If point 0's
-   square is the brighter one, the whole order is reversed. If the two differ by less than a
-   quarter of the board's contrast, the frame is reported ``ambiguous``, not ordered by chance.
+1. Handedness: with the printed side facing the platform's −z (``printed_face="-z"``, OpenCV's
+   convention) the camera looks along the pattern's +z, so the pattern's x and y axes keep the
+   image's orientation (``dx × dy > 0`` with y down); with ``"+z"`` the camera looks along −z and
+   the image shows the pattern mirrored (``dx × dy < 0``). A grid with the other handedness is
+   the same grid read mirrored: its columns are reversed.
+2. The half turn, by the colours. With one square count even and the other odd (e.g. 7 × 10) a
+   half turn swaps the colours: every inner corner's (−x, −y)/(+x, +y) diagonal is dark when
+   ``i + j`` is even (the vote of all corners), and the corner square beyond point 0 is black,
+   the one beyond the last point white. If both say "reversed", the order is reversed; if they
+   disagree or are too faint the colours do not decide. Then (and always on boards whose square
+   counts are both even or both odd, symmetric under a half turn) the corners come in a
+   geometric convention (point 0 is the end of the grid nearer the image's top) with
+   ``ambiguous=True``: the caller resolves it (the other image, the robot's kinematics, the last
+   tracked pose), never by chance.
 
 Detectors: ``classic`` = ``cv2.findChessboardCorners`` + ``cv2.cornerSubPix`` (fast);
 ``sb`` = ``cv2.findChessboardCornersSB`` (~30–90× slower; on our rendered boards *less* accurate than
@@ -37,23 +44,38 @@ MIN_SHARPNESS = 0.12  # median edge-profile steepness at the corners below which
 
 @dataclass(frozen=True)
 class BoardDetection:
-    """A detection: ``corners`` (rows·cols, 2) distorted pixels in pattern order when ``ok``."""
+    """A detection: ``corners`` (rows·cols, 2) distorted pixels in pattern order when ``ok``.
+
+    With ``ambiguous`` the order is the §1 order or its exact reverse (a half turn): see
+    :func:`order_corners`."""
 
     status: str
     corners: Array | None = None
     sharpness: float = float("nan")
     reason: str = ""
+    ambiguous: bool = False  # ok, but the colours do not tell the half turn: ``corners`` in the geometric convention
 
     @property
     def ok(self) -> bool:
         return self.status == "ok"
 
 
-def check_board(rows: int, cols: int) -> None:
-    """Refuse boards whose colours do not fix the corner order under a half turn."""
+PRINTED_FACES = ("-z", "+z")
+
+
+def check_printed_face(face: str) -> str:
+    """``face`` if it is ``"-z"`` or ``"+z"`` (contract §7), else :class:`InputError`."""
+    if face not in PRINTED_FACES:
+        raise InputError(f"the printed face must be '-z' or '+z', got {face!r}")
+    return face
+
+
+def check_board(rows: int, cols: int, *, symmetric_ok: bool = False) -> None:
+    """Refuse boards whose colours do not fix the corner order under a half turn (unless
+    ``symmetric_ok``: stereo calibration needs only left/right consistency)."""
     if rows < 2 or cols < 2:
         raise InputError(f"the board needs at least 2 × 2 inner corners, got {rows} × {cols}")
-    if (rows + cols) % 2 == 0:
+    if not symmetric_ok and (rows + cols) % 2 == 0:
         raise InputError(
             f"a {rows + 1} × {cols + 1}-square board looks the same after a half turn, so its corner "
             "order cannot be told from the image: use a board with one even and one odd square count "
@@ -80,13 +102,28 @@ def _patch_mean(gray: np.ndarray, centre: Array, radius: float) -> float:
     return float(patch.mean()) if patch.size else float("nan")
 
 
-def order_corners(gray: np.ndarray, corners: Array, rows: int, cols: int) -> tuple[Array | None, str]:
-    """Put detector corners (rows·cols, 2) into pattern order; ``(None, reason)`` if undecidable."""
+HALF_TURN_VOTE = 0.25
+"""Smallest mean polarity of the inner corners (in units of the board's contrast) that decides the half turn."""
+
+
+def order_corners(
+    gray: np.ndarray, corners: Array, rows: int, cols: int, *, printed_face: str = "-z"
+) -> tuple[Array, bool]:
+    """Put detector corners (rows·cols, 2) into pattern order: ``(ordered, ambiguous)``.
+
+    ``ambiguous`` True: the colours do not tell the half turn (or the board is symmetric under
+    it); ``ordered`` is then the geometric convention (:func:`half_turn_convention`), the §1
+    order or its exact reverse.
+    """
     g = corners.reshape(rows, cols, 2).copy()
     dx, dy = g[0, 1] - g[0, 0], g[1, 0] - g[0, 0]
-    if dx[0] * dy[1] - dx[1] * dy[0] < 0:  # mirrored reading: reverse the columns
+    handed = 1.0 if printed_face == "-z" else -1.0  # "+z": the image shows the pattern mirrored
+    if handed * (dx[0] * dy[1] - dx[1] * dy[0]) < 0:  # mirrored reading: reverse the columns
         g = g[:, ::-1]
-    # Centres of the corner squares beyond point 0 and beyond the last point (outside the grid).
+    if (rows + cols) % 2 == 0:  # symmetric under a half turn: no colour can decide
+        return half_turn_convention(g.reshape(-1, 2), rows, cols), True
+    vote = _half_turn_vote(gray, g, rows, cols)  # > 0: as read; < 0: half turn
+    # The corner squares beyond point 0 and beyond the last point (outside the grid).
     c0 = g[0, 0] - 0.5 * (g[0, 1] - g[0, 0]) - 0.5 * (g[1, 0] - g[0, 0])
     c1 = g[-1, -1] + 0.5 * (g[-1, -1] - g[-1, -2]) + 0.5 * (g[-1, -1] - g[-2, -1])
     radius = 0.2 * min(np.linalg.norm(g[0, 1] - g[0, 0]), np.linalg.norm(g[1, 0] - g[0, 0]))
@@ -95,11 +132,39 @@ def order_corners(gray: np.ndarray, corners: Array, rows: int, cols: int) -> tup
     a = _patch_mean(gray, 0.5 * (g[0, 0] + g[1, 1]), radius)
     b = _patch_mean(gray, 0.5 * (g[0, 1] + g[1, 2]) if cols > 2 else 0.5 * (g[1, 0] + g[2, 1]), radius)
     contrast = abs(a - b)
-    if not np.isfinite([i0, i1, contrast]).all() or abs(i0 - i1) < 0.25 * max(contrast, 1.0):
-        return None, "the corner squares' colours do not tell the board's orientation (half-turn ambiguity)"
-    if i0 > i1:  # point 0's square is the white one: the reading is rotated by a half turn
+    squares = 0
+    if np.isfinite([i0, i1, contrast]).all() and abs(i0 - i1) >= 0.25 * max(contrast, 1.0):
+        squares = 1 if i0 < i1 else -1  # point 0's square is the black one: as read
+    votes = 1 if vote > HALF_TURN_VOTE else -1 if vote < -HALF_TURN_VOTE else 0
+    if votes * squares < 0 or votes == squares == 0:  # they contradict each other, or neither speaks
+        return half_turn_convention(g.reshape(-1, 2), rows, cols), True
+    if (votes or squares) < 0:  # the reading is rotated by a half turn
         g = g[::-1, ::-1]
-    return g.reshape(-1, 2), ""
+    return g.reshape(-1, 2), False
+
+
+def half_turn_convention(corners: Array, rows: int, cols: int) -> Array:
+    """Of a grid (rows·cols, 2) and its reverse (the half turn), the one whose point 0 lies nearer
+    the image's top (smaller y; on a tie, smaller x). Two nearly parallel cameras agree on it
+    unless the grid's diagonal is nearly horizontal; callers check that (:mod:`.measure`)."""
+    d = corners[-1] - corners[0]
+    if d[1] < 0 or (abs(d[1]) < 1e-9 and d[0] < 0):
+        return corners[::-1].copy()
+    return corners
+
+
+def _half_turn_vote(gray: np.ndarray, g: Array, rows: int, cols: int) -> float:
+    """Mean polarity of the inner corners in units of the board's contrast: ≈ +1 when the grid
+    ``g`` (rows, cols, 2) is in the §1 order, ≈ −1 when it is read rotated by a half turn (on
+    boards with one square count even and the other odd), ≈ 0 when the colours do not tell."""
+    g = g.astype(np.float32)
+    dx, dy = _grid_step(g, 1), _grid_step(g, 0)
+    pts = g + (_QUADRANTS[:, 0, None, None, None] * dx + _QUADRANTS[:, 1, None, None, None] * dy) / np.float32(3)
+    samples = cv2.remap(gray, pts.reshape(4 * rows, cols, 2), None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    mm, pp, mp, pm = samples.reshape(4, rows, cols).astype(np.float64)
+    contrast = max(float(samples.max()) - float(samples.min()), 1.0)
+    polarity = ((mp + pm) - (mm + pp)) / 2 * _expected_polarity(rows, cols)
+    return float(np.mean(polarity) / contrast)
 
 
 def corner_sharpness(gray: np.ndarray, corners: Array, spacing_px: float) -> float:
@@ -134,10 +199,13 @@ def detect_board(
     roi: tuple[int, int, int, int] | None = None,
     min_sharpness: float = MIN_SHARPNESS,
     thorough: bool = True,
+    printed_face: str = "-z",
 ) -> BoardDetection:
     """Find the ``rows`` × ``cols`` inner corners in ``image``; ``roi = (x, y, w, h)`` limits the search.
 
     ``thorough=False`` (tracking) skips the slow adaptive-threshold retry of the classic detector.
+    ``printed_face`` (contract §7): the pattern side the board is printed on, ``"-z"`` or ``"+z"``.
+    A board whose half turn the colours cannot tell is ``ok`` with ``ambiguous=True``.
     """
     if detector not in DETECTORS:
         raise InputError(f"unknown detector {detector!r}: choose one of {', '.join(DETECTORS)}")
@@ -199,17 +267,21 @@ def detect_board(
     sharp = corner_sharpness(gray, corners, spacing)
     if sharp < min_sharpness:
         return BoardDetection("blurred", sharpness=sharp, reason=f"the image is too blurred (sharpness {sharp:.2f})")
-    ordered, why = order_corners(gray, corners, rows, cols)
-    if ordered is None:
-        return BoardDetection("ambiguous", sharpness=sharp, reason=why)
-    why = verify_grid(gray, ordered, rows, cols)
+    ordered, ambiguous = order_corners(gray, corners, rows, cols, printed_face=printed_face)
+    why = verify_grid(gray, ordered, rows, cols, either_half_turn=ambiguous)
     if why:
         return BoardDetection("inconsistent", sharpness=sharp, reason=why)
-    return BoardDetection("ok", ordered, sharp)
+    reason = "the colours do not tell the board's half turn (ambiguous order)" if ambiguous else ""
+    return BoardDetection("ok", ordered, sharp, reason, ambiguous)
 
 
-def verify_grid(gray: np.ndarray, corners: Array, rows: int, cols: int, *, min_contrast: float = 0.3) -> str:
+def verify_grid(
+    gray: np.ndarray, corners: Array, rows: int, cols: int, *, min_contrast: float = 0.3, either_half_turn: bool = False
+) -> str:
     """Check that ordered corners (rows·cols, 2) sit on the board's saddles with the right colours.
+
+    ``either_half_turn``: the order may be the reverse (an ambiguous half turn): the colours are
+    then checked up to one sign for the whole board.
 
     Around corner (i, j) the squares on its (−x, −y)/(+x, +y) diagonal are black when i + j is
     even and white when odd (contract §1), the other diagonal the opposite. Sampling the four
@@ -227,6 +299,8 @@ def verify_grid(gray: np.ndarray, corners: Array, rows: int, cols: int, *, min_c
     lo, hi = float(samples.min()), float(samples.max())
     contrast = max(hi - lo, 1.0)
     polarity = ((mp + pm) - (mm + pp)) / 2 * _expected_polarity(rows, cols)
+    if either_half_turn and np.median(polarity) < 0:
+        polarity = -polarity
     same_diagonals = (np.abs(mm - pp) < 0.5 * contrast) & (np.abs(mp - pm) < 0.5 * contrast)
     bad = ~((polarity > min_contrast * contrast) & same_diagonals)
     if hi - lo < 20:  # grey levels: no board-like contrast at all

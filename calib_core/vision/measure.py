@@ -1,15 +1,18 @@
 """From a stereo image pair to ordered chessboard corners and the board's pose (``hybridcal measure``).
 
 Pipeline: detect in both images (:mod:`.detect`), check that the two orders agree through the
-epipolar geometry, triangulate with per-corner covariance (:mod:`.triangulate`), fit the pose
-(:mod:`.pose`), optionally refine it on the pixels. Pixel noise, when not given, is estimated from
-the pair itself: the epipolar (Sampson) distances of correct matches are the pixel noise seen
-through one constraint, so their RMS estimates σ.
+epipolar geometry (when the colours of one image cannot tell the board's half turn, that image
+takes the order that agrees with the other; when neither can, the pair is measured in the left
+image's geometric order and flagged ``half_turn_ambiguous``, contract §7), triangulate with
+per-corner covariance (:mod:`.triangulate`), fit the pose (:mod:`.pose`), optionally refine it on
+the pixels. Pixel noise, when not given, is estimated from the pair itself: the epipolar
+(Sampson) distances of correct matches are the pixel noise seen through one constraint, so their
+RMS estimates σ.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -18,7 +21,7 @@ import numpy as np
 from ..errors import InputError
 from ..se3 import Array
 from .camera import StereoCamera
-from .detect import BoardDetection, check_board, detect_board
+from .detect import BoardDetection, check_board, check_printed_face, detect_board
 from .pose import pose_from_points, refine_pose_reprojection
 from .triangulate import sampson_distance, triangulate_ideal
 
@@ -47,9 +50,11 @@ class StereoMeasurement:
     pixel_sigma: float  # px, used for the covariance
     epipolar_rms_px: float
     reprojection_rms_px: float
+    half_turn_ambiguous: bool = False  # the points may be in the exact reverse order (contract §7)
 
     def to_json(self) -> dict:
         return {
+            "half_turn_ambiguous": self.half_turn_ambiguous,
             "points_camera": self.points_camera.tolist(),
             "T_camera_pattern": self.T_camera_pattern.tolist(),
             "pose_covariance": self.pose_covariance.tolist(),
@@ -84,6 +89,34 @@ def _require(det: BoardDetection, side: str) -> Array:
     return det.corners
 
 
+def half_turn(corners: Array) -> Array:
+    """The exact reverse order (point k ↔ point N−1−k): a row-major grid read after a half turn."""
+    return np.asarray(corners)[::-1].copy()
+
+
+def align_half_turns(camera: StereoCamera, left: BoardDetection, right: BoardDetection) -> tuple[Array, Array, bool]:
+    """``(left, right, ambiguous)`` corner pixels in one order, from two ``ok`` detections.
+
+    An image whose colours did not tell the half turn takes the order (of its two) that agrees
+    epipolarly with the other image; ``ambiguous`` is True when neither image could tell (both
+    then follow the left image's geometric convention). Two decided images are left as they are
+    (a disagreement is reported by :func:`measure_detections`).
+    """
+    lp, rp = left.corners, right.corners
+    if not (left.ambiguous or right.ambiguous):
+        return lp, rp, False
+    F = camera.fundamental_matrix
+    ul, ur = camera.undistort_pixels(lp, "left"), camera.undistort_pixels(rp, "right")
+    as_is = float(np.median(sampson_distance(F, ul, ur)))
+    flipped = float(np.median(sampson_distance(F, ul, ur[::-1])))
+    if flipped < as_is:
+        if right.ambiguous:
+            rp = half_turn(rp)
+        else:  # only the left image is undecided: it follows the right one
+            lp = half_turn(lp)
+    return lp, rp, left.ambiguous and right.ambiguous
+
+
 def measure_detections(
     camera: StereoCamera,
     pattern: Array,
@@ -92,8 +125,11 @@ def measure_detections(
     *,
     pixel_sigma: float | None = None,
     refine: bool = True,
+    half_turn_ambiguous: bool = False,
 ) -> StereoMeasurement:
-    """Triangulate ordered corner pixels (N, 2) of both images and fit ``T_camera_pattern``."""
+    """Triangulate ordered corner pixels (N, 2) of both images and fit ``T_camera_pattern``.
+
+    ``half_turn_ambiguous`` is passed through to the result (the order may be the reverse one)."""
     ul = camera.undistort_pixels(left, "left")
     ur = camera.undistort_pixels(right, "right")
     F = camera.fundamental_matrix
@@ -153,7 +189,53 @@ def measure_detections(
         pixel_sigma=sigma,
         epipolar_rms_px=float(np.sqrt(np.mean(epi**2))),
         reprojection_rms_px=rms_px,
+        half_turn_ambiguous=half_turn_ambiguous,
     )
+
+
+HALF_TURN_DECISIVE_RAD = np.deg2rad(60.0)
+"""A predicted pose decides an ambiguous half turn when it is within this angle of one order's
+pose (the two orders' poses are 180° apart about the board's normal, so the other is then more
+than 120° away)."""
+
+
+def rotation_angle(R1: Array, R2: Array) -> float:
+    """The angle (rad) of ``R1ᵀ R2``."""
+    c = (np.trace(R1.T @ R2) - 1.0) / 2.0
+    return float(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def resolve_half_turn(
+    camera: StereoCamera,
+    pattern: Array,
+    m: StereoMeasurement,
+    T_reference: Array,
+    *,
+    pixel_sigma: float | None = None,
+    refine: bool = True,
+    max_angle_rad: float = HALF_TURN_DECISIVE_RAD,
+) -> tuple[StereoMeasurement | None, str]:
+    """An ambiguous measurement ``m`` in the order whose pose agrees with ``T_reference``
+    (T_camera_platform (4, 4) predicted by the kinematics, or the last tracked pose).
+
+    Returns ``(measurement, "")`` (no longer ambiguous) or ``(None, reason)`` when the
+    reference is no nearer than ``max_angle_rad`` to either order's pose: never a guess.
+    """
+    if not m.half_turn_ambiguous:
+        return m, ""
+    R_ref = np.asarray(T_reference, float)[:3, :3]
+    other = measure_detections(
+        camera, pattern, half_turn(m.left_px), half_turn(m.right_px), pixel_sigma=pixel_sigma, refine=refine
+    )
+    angles = [rotation_angle(R_ref, c.T_camera_pattern[:3, :3]) for c in (m, other)]
+    best = int(np.argmin(angles))
+    if angles[best] > max_angle_rad:
+        return None, (
+            f"the board's half turn is ambiguous and the predicted pose decides neither order "
+            f"({np.rad2deg(min(angles)):.0f}° from the nearer)"
+        )
+    chosen = (m, other)[best]
+    return replace(chosen, half_turn_ambiguous=False), ""
 
 
 def measure_pair(
@@ -167,18 +249,34 @@ def measure_pair(
     detector: str = "classic",
     pixel_sigma: float | None = None,
     refine: bool = True,
+    printed_face: str = "-z",
+    predicted: Array | None = None,
 ) -> StereoMeasurement:
-    """Detect, order, match, triangulate and fit; :class:`MeasurementError` says why a pair fails."""
+    """Detect, order, match, triangulate and fit; :class:`MeasurementError` says why a pair fails.
+
+    ``printed_face``: contract §7. When neither image's colours tell the half turn, the result has
+    ``half_turn_ambiguous`` set, unless ``predicted`` (T_camera_platform (4, 4) the kinematics
+    expect) decides it (:func:`resolve_half_turn`).
+    """
     check_board(rows, cols)
+    check_printed_face(printed_face)
     for name, img in (("left", left_image), ("right", right_image)):
         if (img.shape[1], img.shape[0]) != tuple(camera.image_size):
             raise InputError(
                 f"{name} image is {img.shape[1]}×{img.shape[0]} but the stereo calibration is for "
                 f"{camera.image_size[0]}×{camera.image_size[1]}"
             )
-    left = _require(detect_board(left_image, rows, cols, detector=detector), "left")
-    right = _require(detect_board(right_image, rows, cols, detector=detector), "right")
-    return measure_detections(camera, pattern, left, right, pixel_sigma=pixel_sigma, refine=refine)
+    dl = detect_board(left_image, rows, cols, detector=detector, printed_face=printed_face)
+    dr = detect_board(right_image, rows, cols, detector=detector, printed_face=printed_face)
+    _require(dl, "left"), _require(dr, "right")
+    left, right, ambiguous = align_half_turns(camera, dl, dr)
+    m = measure_detections(
+        camera, pattern, left, right, pixel_sigma=pixel_sigma, refine=refine, half_turn_ambiguous=ambiguous
+    )
+    if ambiguous and predicted is not None:
+        resolved, _ = resolve_half_turn(camera, pattern, m, predicted, pixel_sigma=pixel_sigma, refine=refine)
+        m = resolved if resolved is not None else m
+    return m
 
 
 def remeasure_poses(
@@ -190,8 +288,12 @@ def remeasure_poses(
     cols: int,
     *,
     detector: str = "classic",
+    printed_face: str = "-z",
 ) -> tuple[dict, dict[int, str]]:
     """Replace every pose's points by those measured from its stereo images (``pose["images"]``).
+
+    A pair whose half turn the colours cannot tell gets ``"half_turn_ambiguous": true``
+    (contract §7; ``calibrate`` resolves it).
 
     Returns the new measurement dict (points, per-point covariance, measured pose) and, per pose
     index, why its pair failed; failed poses are left out of the new file, never kept with stale
@@ -206,13 +308,16 @@ def remeasure_poses(
         left = read_image(Path(base_dir) / images["left"], camera)
         right = read_image(Path(base_dir) / images["right"], camera)
         try:
-            m = measure_pair(camera, left, right, rows, cols, pattern, detector=detector)
+            m = measure_pair(camera, left, right, rows, cols, pattern, detector=detector, printed_face=printed_face)
         except MeasurementError as exc:
             failed[i] = f"{exc.status}: {exc}"
             continue
-        new = {k: v for k, v in pose.items() if k not in ("points_camera", "points_covariance", "T_camera_platform")}
+        stale = ("points_camera", "points_covariance", "T_camera_platform", "half_turn_ambiguous")
+        new = {k: v for k, v in pose.items() if k not in stale}
         new["points_camera"] = m.points_camera.tolist()
         new["points_covariance"] = m.covariance.tolist()
+        if m.half_turn_ambiguous:
+            new["half_turn_ambiguous"] = True
         poses.append(new)
     out["poses"] = poses
     return out, failed
