@@ -30,6 +30,8 @@ MEASUREMENTS_FORMAT = "hybrid-calibration-measurements/1"
 RESULT_FORMAT = "hybrid-calibration-result/1"
 TRUTH_FORMAT = "hybrid-calibration-truth/1"
 MIN_POSES = 3
+PRINTED_FACES = ("-z", "+z")
+"""``pattern.printed_face`` (contract §7): the platform side the board is printed on."""
 DEFAULT_ROBOT = "scorbot_er4u_triglide.json"
 """The robot description shipped in ``calib_core/data`` (see docs/robot.md for its sources)."""
 
@@ -44,6 +46,7 @@ class Pose:
     T_camera_platform: Array | None = None  # (4, 4)
     ordered: bool = True
     points_covariance: Array | None = None  # (N, 3, 3) mm², camera frame (optional)
+    half_turn_ambiguous: bool = False  # points in the pattern order or its exact reverse (contract §7)
 
 
 @dataclass(frozen=True)
@@ -266,7 +269,10 @@ def parse_robot(obj: Any, where: str = "robot") -> HybridRobot:
     if len(points) < 3:
         raise InputError(f"{wpat}: at least 3 points are needed")
     tool = as_array(obj.get("tool_point", [0, 0, 0]), (3,), f"{where}.tool_point")
-    return HybridRobot(serial, triglide, points, rows, cols, tool)
+    face = pat.get("printed_face", "-z")
+    if face not in PRINTED_FACES:
+        raise InputError(f"{wpat}.printed_face: expected '-z' or '+z', got {face!r}")
+    return HybridRobot(serial, triglide, points, rows, cols, tool, face)
 
 
 # ------------------------------------------------------------------------ measurements (§2)
@@ -281,6 +287,13 @@ def parse_pose(p: Any, robot: HybridRobot, w: str = "pose", *, check_reach: bool
     ordered = p.get("ordered", True)
     if not isinstance(ordered, bool):
         raise InputError(f"{w}.ordered: expected true or false")
+    ambiguous = p.get("half_turn_ambiguous", False)
+    if not isinstance(ambiguous, bool):
+        raise InputError(f"{w}.half_turn_ambiguous: expected true or false")
+    if ambiguous and not ("points_camera" in p and ordered):
+        raise InputError(
+            f"{w}.half_turn_ambiguous: applies to ordered 'points_camera' only (their order or its exact reverse)"
+        )
     pts = T = cov = None
     if "points_camera" in p:
         pts = as_array(p["points_camera"], (None, 3), f"{w}.points_camera")
@@ -307,7 +320,7 @@ def parse_pose(p: Any, robot: HybridRobot, w: str = "pose", *, check_reach: bool
             robot.parallel.platform_position(qp)
         except InputError as exc:
             raise type(exc)(f"{w}: {exc}") from None
-    return Pose(qs, qp, pts, T, ordered, cov)
+    return Pose(qs, qp, pts, T, ordered, cov, ambiguous)
 
 
 def parse_measurements(obj: Any, *, check_reach: bool = True) -> MeasurementSet:

@@ -27,6 +27,7 @@ class HybridRobot:
     pattern_rows: int | None = None
     pattern_cols: int | None = None
     tool_point: Array = field(default_factory=lambda: np.zeros(3))  # platform frame, mm
+    printed_face: str = "-z"  # the platform side the board is printed on (contract §7): "-z" or "+z"
 
     def check(self, q_serial: ArrayLike, q_parallel: ArrayLike) -> None:
         """Raise :class:`~calib_core.errors.ReachError` if any pose is off limits or unreachable."""
