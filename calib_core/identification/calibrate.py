@@ -14,15 +14,16 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.special import gammaincinv
 
 from .. import se3
-from ..errors import ConvergenceError, IdentifiabilityError, InputError
+from ..errors import ConvergenceError, HybridCalError, IdentifiabilityError, InputError
 from ..formats import RESULT_FORMAT, MeasurementSet
 from ..se3 import Array
+from .halfturn import ambiguous_poses, resolve_half_turns
 from .initial import robot_world_hand_eye
 from .metrics import pose_errors, summarise
 from .paper import error_twists, fit_paper
@@ -63,6 +64,7 @@ class IdentificationResult:
     n_poses: int = 0
     n_points: int = 0
     history: list[dict] = field(default_factory=list)  # the LM's accepted steps: iteration, cost, damping
+    poses_reversed: list[int] = field(default_factory=list)  # ambiguous poses taken in reverse order (§7)
 
     @property
     def xi_a(self) -> Array:
@@ -97,6 +99,7 @@ class IdentificationResult:
             },
             "noise": self.noise,
             "outlier_poses": self.outlier_poses,
+            "poses_reversed": self.poses_reversed,
             "initialisation": self.initialisation,
             "poses": self.n_poses,
             "points": self.n_points,
@@ -212,7 +215,63 @@ def calibrate(
     that do not determine the parameters (with the missing motion named), and
     :class:`ConvergenceError` if the solver fails. ``on_iteration`` receives each LM step
     (``{"iteration", "cost", "damping"}``, iteration 0 the start) as it is taken.
+
+    Poses flagged ``half_turn_ambiguous`` (contract §7) are resolved from the others and the
+    kinematics (:mod:`.halfturn`); the result's ``poses_reversed`` lists those taken in reverse.
+    A solution that explains nothing but would with the corners mirrored is refused as a board
+    printed on the other face (``pattern.printed_face``).
     """
+    _check_options(ms, method=method, init=init, robust=robust)
+    try:
+        return _calibrate_resolving(ms, method=method, init=init, robust=robust, on_iteration=on_iteration)
+    except ConvergenceError:
+        face = _mirrored_face_explains(ms, method=method, init=init, robust=robust)
+        if face is None:
+            raise
+        other = "+z" if ms.robot.printed_face == "-z" else "-z"
+        raise InputError(
+            f"the corners are mirrored relative to the pattern: the board is printed on the platform's {other} "
+            f"face, not {ms.robot.printed_face}; set pattern.printed_face to '{other}' and measure again "
+            f"(hybridcal measure/remeasure --printed-face {other})"
+        ) from None
+
+
+def _calibrate_resolving(ms: MeasurementSet, *, on_iteration=None, **options) -> IdentificationResult:
+    """:func:`_calibrate_ordered`, after resolving the ambiguous half turns (if any)."""
+    if not ambiguous_poses(ms):
+        return _calibrate_ordered(ms, on_iteration=on_iteration, **options)
+    result, resolved, flipped = resolve_half_turns(ms, lambda m: _calibrate_ordered(m, **options))
+    if on_iteration is not None:  # stream the final solve's steps (the trial solves stay quiet)
+        result = _calibrate_ordered(resolved, on_iteration=on_iteration, **options)
+    result.poses_reversed = flipped
+    return result
+
+
+def _mirrored_face_explains(ms: MeasurementSet, **options) -> bool | None:
+    """True when the data fit with every pose's corners mirrored (columns or rows reversed): the
+    signature of a board measured with the wrong ``printed_face``. None when they do not either."""
+    rows, cols = ms.robot.pattern_rows, ms.robot.pattern_cols
+    if rows is None or cols is None or any(p.points_camera is None or not p.ordered for p in ms.poses):
+        return None
+    grid = np.arange(rows * cols).reshape(rows, cols)
+    for perm in (grid[:, ::-1].ravel(), grid[::-1, :].ravel()):
+        poses = tuple(
+            replace(
+                p,
+                points_camera=p.points_camera[perm],
+                points_covariance=None if p.points_covariance is None else p.points_covariance[perm],
+            )
+            for p in ms.poses
+        )
+        try:
+            _calibrate_resolving(replace(ms, poses=poses), **options)
+        except HybridCalError:
+            continue
+        return True
+    return None
+
+
+def _check_options(ms: MeasurementSet, *, method: str, init: str, robust: str | None) -> None:
     if method not in METHODS:
         raise InputError(f"unknown method {method!r}: choose one of {', '.join(METHODS)}")
     if init not in INITS:
@@ -224,6 +283,16 @@ def calibrate(
     if init == "nominal" and ms.nominal is None:
         raise InputError("init 'nominal' needs a nominal T_a, T_b in the measurement file")
 
+
+def _calibrate_ordered(
+    ms: MeasurementSet,
+    *,
+    method: str = "points-ml",
+    init: str = "best",
+    robust: str | None = None,
+    on_iteration: Callable[[dict], None] | None = None,
+) -> IdentificationResult:
+    """:func:`calibrate` of a set without ambiguous half turns (options already checked)."""
     t0 = time.perf_counter()
     prob = build_problem(ms)
     check_motion(prob.G)
