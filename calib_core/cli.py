@@ -181,6 +181,7 @@ def _cmd_measure(args: argparse.Namespace) -> int:
         detector=args.detector,
         pixel_sigma=args.pixel_sigma,
         refine=not args.no_refine,
+        printed_face=args.printed_face,
     )
     result = m.to_json()
     if args.output:
@@ -205,8 +206,16 @@ def _cmd_remeasure(args: argparse.Namespace) -> int:
     check_board(robot.pattern_rows, robot.pattern_cols)
     camera = StereoCamera.load(args.stereo)
     base = Path(args.measurements).parent
+    face = args.printed_face or robot.printed_face  # the option overrides the robot description's
     out, failed = remeasure_poses(
-        meas, base, camera, robot.pattern, robot.pattern_rows, robot.pattern_cols, detector=args.detector
+        meas,
+        base,
+        camera,
+        robot.pattern,
+        robot.pattern_rows,
+        robot.pattern_cols,
+        detector=args.detector,
+        printed_face=face,
     )
     if len(out["poses"]) < 3:  # one line: how many failed, and the first reason
         first = next(iter(failed.items()), None)
@@ -217,21 +226,28 @@ def _cmd_remeasure(args: argparse.Namespace) -> int:
     for i, why in failed.items():
         sys.stderr.write(f"hybridcal: pose {i} left out: {why}\n")
     write_json_atomic(args.output, out)
-    sys.stderr.write(f"measured {len(out['poses'])} of {len(meas['poses'])} poses into {args.output}\n")
+    ambiguous = sum(bool(p.get("half_turn_ambiguous")) for p in out["poses"])
+    extra = f" ({ambiguous} with an ambiguous half turn, for calibrate to resolve)" if ambiguous else ""
+    sys.stderr.write(f"measured {len(out['poses'])} of {len(meas['poses'])} poses into {args.output}{extra}\n")
     return 0
 
 
 def _cmd_stereo_calibrate(args: argparse.Namespace) -> int:
-    from .formats import write_text_atomic
+    from .formats import write_json_atomic, write_text_atomic
     from .vision.stereo_calibration import format_stereo_report, stereo_calibrate
 
-    cal = stereo_calibrate(args.folder, args.rows, args.cols, args.square, detector=args.detector)
+    for path in (args.output, args.json):
+        folder = Path(path).parent if path and str(Path(path).parent) else Path(".")
+        if path and not folder.is_dir():
+            raise InputError(f"{path}: cannot write, the folder {folder} does not exist")
+    cal = stereo_calibrate(
+        args.folder, args.rows, args.cols, args.square, detector=args.detector, keep_outliers=args.keep_outliers
+    )
     report = format_stereo_report(cal)
     if args.report:
         write_text_atomic(args.report, report)
-    folder = Path(args.output).parent if str(Path(args.output).parent) else Path(".")
-    if not folder.is_dir():
-        raise InputError(f"{args.output}: cannot write, the folder {folder} does not exist")
+    if args.json:
+        write_json_atomic(args.json, cal.to_json())
     cal.camera.save(args.output)
     if not args.report:
         sys.stderr.write(report)
@@ -272,6 +288,12 @@ def build_parser(extend=None) -> argparse.ArgumentParser:
     p.add_argument("--detector", choices=("classic", "sb"), default="classic")
     p.add_argument("--pixel-sigma", type=float, help="corner noise in px (default: estimated from the pair)")
     p.add_argument("--no-refine", action="store_true", help="skip the reprojection refinement of the pose")
+    p.add_argument(
+        "--printed-face",
+        choices=("-z", "+z"),
+        default="-z",
+        help="the platform side the board is printed on (contract §7; default -z)",
+    )
     p.set_defaults(func=_cmd_measure)
 
     p = sub.add_parser("remeasure", help="measure every pose of a measurement file from its stereo images")
@@ -279,6 +301,11 @@ def build_parser(extend=None) -> argparse.ArgumentParser:
     p.add_argument("--stereo", required=True, help="stereo camera file (OpenCV YAML)")
     p.add_argument("-o", "--output", required=True, help="measurement file to write")
     p.add_argument("--detector", choices=("classic", "sb"), default="classic")
+    p.add_argument(
+        "--printed-face",
+        choices=("-z", "+z"),
+        help="the platform side the board is printed on (default: the robot's pattern.printed_face)",
+    )
     p.set_defaults(func=_cmd_remeasure)
 
     p = sub.add_parser("stereo-calibrate", help="calibrate the stereo camera from chessboard image pairs")
@@ -288,7 +315,13 @@ def build_parser(extend=None) -> argparse.ArgumentParser:
     p.add_argument("--square", type=float, required=True, help="square size, mm")
     p.add_argument("-o", "--output", required=True, help="stereo camera file to write (OpenCV YAML)")
     p.add_argument("--report", help="write the report here instead of stderr")
+    p.add_argument("--json", help="also write the report as JSON here")
     p.add_argument("--detector", choices=("classic", "sb"), default="classic")
+    p.add_argument(
+        "--keep-outliers",
+        action="store_true",
+        help="keep views whose error is far above the others' (default: leave them out and calibrate again)",
+    )
     p.set_defaults(func=_cmd_stereo_calibrate)
 
     p = sub.add_parser("simulate", help="write a simulated measurement file and its truth")

@@ -7,13 +7,24 @@ reports each pair's RMS reprojection error so a bad pair can be found and remove
 
 Pairs are found in a folder as ``NAME_left.EXT`` / ``NAME_right.EXT`` (or ``left/NAME.EXT`` and
 ``right/NAME.EXT``); corners are detected (classic detector by default, the more accurate one on
-our boards) and ordered by the
-board's colours (:mod:`.detect`), so both images of a pair and all pairs share one corner order.
+our boards) and ordered (:mod:`.detect`). Only left/right consistency matters here (contract
+§7): each view has its own board pose, so a view read after a half turn is as good as any.
+A view is therefore never refused for an undecidable half turn, and any chessboard will do
+(also one whose square counts are both even or both odd): when the colours of an image do not
+decide, the right image takes, of its two orders (four on a square grid), the one whose
+displacements from the left image's corners vary least — for two nearly parallel cameras the
+correct match moves every corner by about the same disparity, the reversed one by up to the
+board's size.
+
+Views that fit far worse than the others (a moved board, a blurred or mis-detected image) are
+flagged by a robust rule on the stereo per-view RMS ``e``: ``e > max(3 · median(e), median(e) +
+5 · MAD(e))`` (``MAD`` scaled by 1.4826 to a standard deviation); they are left out and
+everything is calibrated again (once), unless ``keep_outliers``.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -27,14 +38,42 @@ from .measure import read_image
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm")
 MIN_PAIRS = 5
+OUTLIER_MEDIAN_FACTOR = 3.0
+OUTLIER_MADS = 5.0
 
 
 @dataclass(frozen=True)
 class StereoCalibration:
     camera: StereoCamera
-    rms_px: float  # overall RMS reprojection error, both images
-    per_pair_rms_px: dict[str, tuple[float, float]]  # name -> (left, right) RMS
-    skipped: dict[str, str]  # name -> why the pair was not used
+    rms_px: float  # overall RMS reprojection error, both images (cv2.stereoCalibrateExtended)
+    per_pair_rms_px: dict[str, tuple[float, float]]  # name -> (left, right) RMS of the views used
+    skipped: dict[str, str]  # name -> why the pair was not used (detection)
+    rms_left_px: float = float("nan")  # cv2.calibrateCamera of the left camera alone, same views
+    rms_right_px: float = float("nan")
+    outliers: dict[str, str] = field(default_factory=dict)  # name -> why flagged (left out unless kept)
+    outliers_kept: bool = False
+    half_turn_matched: tuple[str, ...] = ()  # views whose right order was matched geometrically
+
+    def to_json(self) -> dict:
+        """The report as JSON (mm, px): per-camera and stereo RMS, baseline, per-view errors, views left out."""
+        c = self.camera
+        return {
+            "pairs_used": len(self.per_pair_rms_px),
+            "rms_px": {"stereo": self.rms_px, "left": self.rms_left_px, "right": self.rms_right_px},
+            "baseline_mm": c.baseline_mm,
+            "image_size": list(c.image_size),
+            "left": {"M": c.M1.tolist(), "D": np.ravel(c.D1).tolist()},
+            "right": {"M": c.M2.tolist(), "D": np.ravel(c.D2).tolist()},
+            "R": c.R.tolist(),
+            "T": np.ravel(c.T).tolist(),
+            "per_view_rms_px": {n: {"left": el, "right": er} for n, (el, er) in self.per_pair_rms_px.items()},
+            "outlier_rule": f"stereo per-view RMS > max({OUTLIER_MEDIAN_FACTOR:g} x median, median + "
+            f"{OUTLIER_MADS:g} x 1.4826 MAD)",
+            "outliers": self.outliers,
+            "outliers_kept": self.outliers_kept,
+            "skipped": self.skipped,
+            "half_turn_matched": list(self.half_turn_matched),
+        }
 
 
 def find_pairs(folder: str | Path) -> list[tuple[str, Path, Path]]:
@@ -60,6 +99,32 @@ def find_pairs(folder: str | Path) -> list[tuple[str, Path, Path]]:
     return pairs
 
 
+def match_right_order(left: np.ndarray, right: np.ndarray, rows: int, cols: int) -> np.ndarray:
+    """Of the right grid's readings that are the same board (its half turn; on a square grid also
+    the quarter turns), the one whose displacements from ``left`` (N, 2) vary least (px)."""
+    g = right.reshape(rows, cols, 2)
+    options = [g, g[::-1, ::-1]]
+    if rows == cols:
+        options += [np.rot90(g, 1), np.rot90(g, 3)]
+    spread = [float(np.sum(np.var(left - o.reshape(-1, 2), axis=0))) for o in options]
+    return options[int(np.argmin(spread))].reshape(-1, 2).copy()
+
+
+def flag_outliers(errors: dict[str, float]) -> dict[str, str]:
+    """Views whose stereo RMS ``e`` exceeds ``max(3 · median, median + 5 · 1.4826 · MAD)``: name -> why."""
+    if len(errors) < 3:
+        return {}
+    e = np.array(list(errors.values()))
+    med = float(np.median(e))
+    mad = 1.4826 * float(np.median(np.abs(e - med)))
+    limit = max(OUTLIER_MEDIAN_FACTOR * med, med + OUTLIER_MADS * mad)
+    return {
+        n: f"reprojection RMS {v:.3f} px is {v / med:.1f}× the median view's {med:.3f} px (limit {limit:.3f} px)"
+        for n, v in errors.items()
+        if v > limit
+    }
+
+
 def stereo_calibrate(
     folder: str | Path,
     rows: int,
@@ -68,19 +133,23 @@ def stereo_calibrate(
     *,
     image_size: tuple[int, int] | None = None,
     detector: str = "classic",
+    keep_outliers: bool = False,
 ) -> StereoCalibration:
     """Calibrate both cameras and their relative pose from the chessboard pairs in ``folder``.
 
     ``detector``: ``classic`` (default; with the one-shot adaptive retry) gives ≈ 0.04 px corners on
     our rendered boards against ≈ 0.1 px for ``sb`` (docs/vision.md), which shows up directly in
-    the principal points.
+    the principal points. Views flagged as outliers (module docstring) are left out and the
+    calibration is run again, unless ``keep_outliers`` (or fewer than ``MIN_PAIRS`` would remain:
+    then they are kept, and said so).
     """
-    check_board(rows, cols)
+    check_board(rows, cols, symmetric_ok=True)
     if not square_mm > 0:
         raise InputError(f"the square size must be positive, got {square_mm}")
     pattern = pattern_grid(rows, cols, square_mm).astype(np.float32)
-    obj, left_pts, right_pts, names = [], [], [], []
+    views: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     skipped: dict[str, str] = {}
+    matched: list[str] = []
     size = image_size
     for name, lpath, rpath in find_pairs(folder):
         left, right = read_image(lpath), read_image(rpath)
@@ -95,18 +164,41 @@ def stereo_calibrate(
         if not (dl.ok and dr.ok):
             skipped[name] = (dl if not dl.ok else dr).reason
             continue
-        obj.append(pattern)
-        left_pts.append(dl.corners.astype(np.float32).reshape(-1, 1, 2))
-        right_pts.append(dr.corners.astype(np.float32).reshape(-1, 1, 2))
-        names.append(name)
-    if len(names) < MIN_PAIRS:
+        lp, rp = dl.corners, dr.corners
+        if dl.ambiguous or dr.ambiguous or rows == cols:
+            rp = match_right_order(lp, rp, rows, cols)
+            matched.append(name)
+        views[name] = (lp.astype(np.float32).reshape(-1, 1, 2), rp.astype(np.float32).reshape(-1, 1, 2))
+    if len(views) < MIN_PAIRS:
         raise InputError(
-            f"only {len(names)} of {len(names) + len(skipped)} pairs show the whole board in both images; "
+            f"only {len(views)} of {len(views) + len(skipped)} pairs show the whole board in both images; "
             f"at least {MIN_PAIRS} are needed"
         )
+    result = _calibrate_views(views, pattern, size)
+    outliers = flag_outliers({n: float(np.sqrt((el**2 + er**2) / 2)) for n, (el, er) in result[2].items()})
+    kept = keep_outliers
+    if outliers and not keep_outliers:
+        if len(views) - len(outliers) >= MIN_PAIRS:
+            result = _calibrate_views({n: v for n, v in views.items() if n not in outliers}, pattern, size)
+        else:
+            kept = True
+            outliers = {
+                n: why + f" (kept: leaving it out would leave fewer than {MIN_PAIRS} pairs)"
+                for n, why in outliers.items()
+            }
+    camera, rms, per_pair, rms_l, rms_r = result
+    return StereoCalibration(camera, rms, per_pair, skipped, rms_l, rms_r, outliers, kept, tuple(matched))
+
+
+def _calibrate_views(views: dict, pattern: np.ndarray, size) -> tuple:
+    """``(camera, stereo RMS, per-view (left, right) RMS, left RMS, right RMS)`` from the views."""
+    names = list(views)
+    obj = [pattern] * len(names)
+    left_pts = [views[n][0] for n in names]
+    right_pts = [views[n][1] for n in names]
     flags = cv2.CALIB_FIX_K3  # five-parameter model without k3: k3 is rarely identifiable
-    _, M1, D1, _, _ = cv2.calibrateCamera(obj, left_pts, size, None, None, flags=flags)
-    _, M2, D2, _, _ = cv2.calibrateCamera(obj, right_pts, size, None, None, flags=flags)
+    rms_l, M1, D1, _, _ = cv2.calibrateCamera(obj, left_pts, size, None, None, flags=flags)
+    rms_r, M2, D2, _, _ = cv2.calibrateCamera(obj, right_pts, size, None, None, flags=flags)
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-10)
     rms, M1, D1, M2, D2, R, T, _, _, _, _, per_view = cv2.stereoCalibrateExtended(
         obj, left_pts, right_pts, M1, D1, M2, D2, size, None, None,
@@ -114,14 +206,15 @@ def stereo_calibrate(
     )  # fmt: skip
     camera = StereoCamera.from_arrays(size, M1, D1.ravel(), M2, D2.ravel(), R, T.ravel())
     per_pair = {n: (float(e[0]), float(e[1])) for n, e in zip(names, np.asarray(per_view).reshape(-1, 2), strict=True)}
-    return StereoCalibration(camera, float(rms), per_pair, skipped)
+    return camera, float(rms), per_pair, float(rms_l), float(rms_r)
 
 
 def format_stereo_report(cal: StereoCalibration) -> str:
-    """Human-readable summary: intrinsics, baseline, RMS overall and per pair, skipped pairs."""
+    """Human-readable summary: intrinsics, baseline, RMS per camera, stereo and per pair, pairs left out."""
     c = cal.camera
     lines = [
         f"Stereo calibration from {len(cal.per_pair_rms_px)} pairs: RMS reprojection error {cal.rms_px:.3f} px",
+        f"  per camera alone (calibrateCamera): left {cal.rms_left_px:.3f} px, right {cal.rms_right_px:.3f} px",
         f"  left:  fx {c.M1[0, 0]:.2f}  fy {c.M1[1, 1]:.2f}  cx {c.M1[0, 2]:.2f}  cy {c.M1[1, 2]:.2f}  "
         f"D {np.round(c.D1, 5).tolist()}",
         f"  right: fx {c.M2[0, 0]:.2f}  fy {c.M2[1, 1]:.2f}  cx {c.M2[0, 2]:.2f}  cy {c.M2[1, 2]:.2f}  "
@@ -132,7 +225,20 @@ def format_stereo_report(cal: StereoCalibration) -> str:
     worst = max(max(v) for v in cal.per_pair_rms_px.values())
     for name, (el, er) in cal.per_pair_rms_px.items():
         flag = "  <- worst" if max(el, er) == worst and len(cal.per_pair_rms_px) > 1 else ""
+        if name in cal.outliers:
+            flag += "  <- outlier (kept)"
         lines.append(f"    {name:<24} {el:7.3f} {er:7.3f}{flag}")
+    for name, why in cal.outliers.items():
+        if not cal.outliers_kept:
+            lines.append(f"    {name:<24} left out: {why}")
     for name, why in cal.skipped.items():
         lines.append(f"    {name:<24} skipped: {why}")
+    if cal.outliers:
+        rule = f"max({OUTLIER_MEDIAN_FACTOR:g} × median, median + {OUTLIER_MADS:g} × MAD)"
+        what = "kept in the calibration" if cal.outliers_kept else "left out and calibrated again"
+        lines.append(f"  {len(cal.outliers)} view(s) fit far worse than the others (RMS > {rule}): {what}")
+    if cal.half_turn_matched:
+        lines.append(
+            f"  {len(cal.half_turn_matched)} view(s) with an undecidable half turn: right order matched to the left"
+        )
     return "\n".join(lines) + "\n"
