@@ -148,7 +148,9 @@ class SimulatedImages:
 
         self.model, self.T_a, self.T_b, self.camera = model, T_a, T_b, camera
         square = float(np.linalg.norm(model.pattern[1] - model.pattern[0]))  # row-major grid
-        self._renderer = LiveRenderer(camera, model.pattern_rows, model.pattern_cols, square, seed=seed)
+        self._renderer = LiveRenderer(
+            camera, model.pattern_rows, model.pattern_cols, square, seed=seed, printed_face=model.printed_face
+        )
         self._view = IN_IMAGES.seen_by(camera)
         w, h = camera.image_size
         self._blank = np.full((h, w), 40, np.uint8)

@@ -46,7 +46,9 @@ class InProcessTracking:
 
     def __init__(self, camera, robot: HybridRobot, on_pose: Callable[[TrackedPose], None]):
         self.camera, self.on_pose = camera, on_pose
-        self.tracker = Tracker(camera.camera, robot.pattern, robot.pattern_rows, robot.pattern_cols)
+        self.tracker = Tracker(
+            camera.camera, robot.pattern, robot.pattern_rows, robot.pattern_cols, printed_face=robot.printed_face
+        )
         self.frame_seconds: list[float] = []  # recent processing times (real s), for the status endpoint
         self.ended = False
 

@@ -112,7 +112,7 @@ def _worker(spec: WorkerSpec, parent: int, joints, alive, poses, control) -> Non
     robot = parse_robot(spec.robot_description)
     camera = default_stereo_camera()
     images = SimulatedImages(robot, np.asarray(spec.T_a), np.asarray(spec.T_b), camera, seed=11)
-    tracker = Tracker(camera, robot.pattern, robot.pattern_rows, robot.pattern_cols)
+    tracker = Tracker(camera, robot.pattern, robot.pattern_rows, robot.pattern_cols, printed_face=robot.printed_face)
     period = 1.0 / spec.rate_hz
     q = _read_joints(joints)  # published before the spawn
     if q is None:

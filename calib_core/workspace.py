@@ -71,8 +71,9 @@ def visible(robot: HybridRobot, T_camera_platform: Array, view: ViewLimits) -> A
         & (np.abs(pts[..., 1] / z) < fy).all(-1)
     )
     # OpenCV's pattern convention: the printed side faces the platform's −z, so a camera sees the
-    # board when the platform's z axis points away from it (T_camera_platform ≈ I when frontal).
-    normal = T_camera_platform[:, :3, 2]
+    # board when the platform's z axis points away from it (T_camera_platform ≈ I when frontal);
+    # a board printed on the +z face (contract §7) is seen when it points towards the camera.
+    normal = T_camera_platform[:, :3, 2] * (1.0 if robot.printed_face == "-z" else -1.0)
     line_of_sight = T_camera_platform[:, :3, 3] / np.linalg.norm(T_camera_platform[:, :3, 3], axis=1, keepdims=True)
     facing = np.sum(normal * line_of_sight, axis=1) > np.cos(np.deg2rad(view.max_tilt_deg))
     ok = in_view & facing

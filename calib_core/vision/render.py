@@ -349,8 +349,12 @@ def render_view(
     levels: tuple[float, float] = DEFAULT_LEVELS,
     rng: np.random.Generator | None = None,
     crop: bool = True,
+    printed_face: str = "-z",
 ) -> np.ndarray:
     """One grayscale image (height, width) uint8 of the board seen by the ``side`` camera.
+
+    ``printed_face`` (contract §7): the platform side the pattern is printed on; ``"+z"`` shows
+    the same squares (at the same platform coordinates) to a camera on the platform's +z side.
 
     ``T_camera_platform`` (4, 4): the platform in the camera (left) frame, mm. ``background``:
     an (height, width) image, a constant grey, or ``None`` for :func:`default_background`.
@@ -373,7 +377,7 @@ def render_view(
             raise ValueError(f"background must be ({h}, {w}), got {bg.shape}")
 
     T = T_side_left @ np.asarray(T_camera_platform, dtype=float)  # platform in this camera
-    prepared = _prepare(camera, side, T, texture)
+    prepared = _prepare(camera, side, T, texture, printed_face)
     if prepared is None:
         image = bg.copy()  # the plane passes through the camera centre: seen edge-on, invisible
     else:
@@ -410,10 +414,11 @@ def _add_noise(image: np.ndarray, noise_sigma: float, noise: np.ndarray | None) 
     return np.clip(image + np.float32(0.5), 0.0, 255.0).astype(np.uint8)  # + ½: round, not truncate
 
 
-def _prepare(camera: StereoCamera, side: str, T: Array, texture: BoardTexture):
+def _prepare(camera: StereoCamera, side: str, T: Array, texture: BoardTexture, printed_face: str = "-z"):
     """``(profiles, G, front)`` for the platform pose ``T`` in this camera, or None when the
     board's plane passes through the camera centre (seen edge-on: invisible). ``G`` (3, 3) maps a
-    normalised ray to the profiles' bins (homogeneous); ``front``: the printed side is seen."""
+    normalised ray to the profiles' bins (homogeneous); ``front``: the printed side is seen (the
+    camera is on the platform's ``printed_face`` side)."""
     M, _, _ = _side_parameters(camera, side)
     r3, t = T[:3, 2], T[:3, 3]
     # The plane z = 0 maps to the camera as X = [r1 r2 t] (x, y, 1); invert it for the rays.
@@ -425,7 +430,7 @@ def _prepare(camera: StereoCamera, side: str, T: Array, texture: BoardTexture):
         return None
     profiles = texture.profiles(ANTIALIAS_SIGMA * _max_texel_stretch(M, T, texture))
     G = profiles.affine @ np.linalg.inv(B)  # normalised ray → profile bins (homogeneous)
-    return profiles, G, distance > 0.0
+    return profiles, G, (distance > 0.0) == (printed_face == "-z")
 
 
 _ZEROS: dict[tuple[int, int], np.ndarray] = {}
@@ -495,6 +500,7 @@ class LiveRenderer:
 
     def __init__(self, camera: StereoCamera, rows: int, cols: int, square_mm: float, *, seed: int = 0, **options):
         self.camera, self.options = camera, options
+        self.printed_face = options.pop("printed_face", "-z")
         self.texture = _board_texture_cached(rows, cols, float(square_mm), px_per_mm=8.0, margin_squares=1.0)
         self.rng = np.random.default_rng(seed)
         w, h = camera.image_size
@@ -522,7 +528,7 @@ class LiveRenderer:
         goes into the image, and its own origin is the image pixel ``(X0, Y0)``. ``box`` None:
         ``blurred`` is the whole image; ``blurred`` None: the board is invisible (the static
         background)."""
-        prepared = _prepare(self.camera, side, T, self.texture)
+        prepared = _prepare(self.camera, side, T, self.texture, self.printed_face)
         if prepared is None:
             return None, None
         window = _board_window(self.camera, side, T, prepared[0])

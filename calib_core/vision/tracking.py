@@ -15,6 +15,13 @@ to its prediction and the two images still agree epipolarly; (2) detect in a win
 last board; (3) detect in the whole frame. A pose is ``valid`` only from a frame where the
 whole pipeline succeeded; consumers check :meth:`TrackedPose.age` against their own limit (the
 safety supervisor refuses stale poses).
+
+Orientation continuity: step (1) keeps the corners' order from frame to frame. A detection whose
+half turn neither image's colours tell (contract §7) is resolved by the pose the caller predicts
+(``process(frame, predicted=T_camera_platform)``, e.g. from the kinematics) or else by the last
+valid pose (at most ``CONTINUITY_S`` old): the order whose pose is within 60° of it wins (the
+other is then more than 120° away). Without either, or when neither order is near, the frame is
+``ambiguous`` (not valid): never a silent flip.
 """
 
 from __future__ import annotations
@@ -32,7 +39,10 @@ from ..errors import HybridCalError, InputError
 from ..se3 import Array
 from .camera import StereoCamera
 from .detect import BoardDetection, board_roi, check_board, detect_board, verify_grid
-from .measure import MeasurementError, measure_detections, read_image
+from .measure import MeasurementError, align_half_turns, measure_detections, read_image, resolve_half_turn
+
+CONTINUITY_S = 1.0
+"""The last valid pose resolves an ambiguous half turn if it is at most this old (s, source clock)."""
 
 
 class CameraError(HybridCalError):
@@ -183,17 +193,21 @@ class Tracker:
         detector: str = "classic",
         pixel_sigma: float | None = None,
         refine: bool = False,
+        printed_face: str = "-z",
     ):
         check_board(rows, cols)
         self.camera, self.pattern, self.rows, self.cols = camera, np.asarray(pattern, float), rows, cols
         self.detector, self.pixel_sigma, self.refine = detector, pixel_sigma, refine
+        self.printed_face = printed_face
         self._last: tuple[Array, Array, Array] | None = None  # pose, left px, right px
         self._motion: tuple[Array, Array] | None = None  # left, right px moved between the last two frames
+        self._reference: tuple[Array, float] | None = None  # last valid pose and its time (orientation continuity)
 
     def reset(self) -> None:
-        """Forget the last board (the next frame is searched in full)."""
+        """Forget the last board (the next frame is searched in full, and nothing resolves a half turn)."""
         self._last = None
         self._motion = None
+        self._reference = None
 
     def _predicted(self, left_img: np.ndarray, right_img: np.ndarray) -> tuple[Array, Array] | None:
         """Corners refined in place around where they should be now: their positions in the last
@@ -235,10 +249,15 @@ class Tracker:
         return x0 >= margin and y0 >= margin and x1 <= w - 1 - margin and y1 <= h - 1 - margin
 
     def _detect(self, img: np.ndarray, roi) -> BoardDetection:
-        return detect_board(img, self.rows, self.cols, detector=self.detector, roi=roi, thorough=False)
+        return detect_board(
+            img, self.rows, self.cols, detector=self.detector, roi=roi, thorough=False, printed_face=self.printed_face
+        )
 
-    def process(self, frame: StereoFrame) -> TrackedPose:
-        """The platform pose in one frame (or why there is none)."""
+    def process(self, frame: StereoFrame, *, predicted: Array | None = None) -> TrackedPose:
+        """The platform pose in one frame (or why there is none).
+
+        ``predicted``: the ``T_camera_platform`` (4, 4) the caller expects (e.g. the kinematics
+        with the calibration in force); it resolves a detection whose half turn is ambiguous."""
         attempts = []
         pred = self._predicted(frame.left, frame.right)
         if pred is not None:
@@ -254,27 +273,60 @@ class Tracker:
                 status, reason = got.status, got.reason
                 continue
             try:
-                m = measure_detections(
-                    self.camera, self.pattern, got[0], got[1], pixel_sigma=self.pixel_sigma, refine=self.refine
-                )
+                m = self._measure(got, frame.timestamp, predicted)
             except MeasurementError as exc:
                 status, reason = exc.status, str(exc)
                 continue
             if self._last is not None:
                 self._motion = (m.left_px - self._last[1], m.right_px - self._last[2])
             self._last = (m.T_camera_pattern, m.left_px, m.right_px)
+            self._reference = (m.T_camera_pattern, frame.timestamp)
             return TrackedPose(frame.timestamp, True, m.T_camera_pattern, m.pose_covariance, "ok", "", name)
         self._last = self._motion = None
         return TrackedPose(frame.timestamp, False, status=status, reason=reason)
 
-    def _both(self, frame: StereoFrame, rois) -> tuple[Array, Array] | BoardDetection:
+    def _measure(self, got, timestamp: float, predicted: Array | None):
+        """The measurement of ``got``: pixels in order (predicted path) or two detections, whose
+        ambiguous half turn is resolved by ``predicted`` or the last valid pose, else refused."""
+        if not isinstance(got[0], BoardDetection):
+            return measure_detections(
+                self.camera, self.pattern, got[0], got[1], pixel_sigma=self.pixel_sigma, refine=self.refine
+            )
+        left, right, ambiguous = align_half_turns(self.camera, got[0], got[1])
+        m = measure_detections(
+            self.camera,
+            self.pattern,
+            left,
+            right,
+            pixel_sigma=self.pixel_sigma,
+            refine=self.refine,
+            half_turn_ambiguous=ambiguous,
+        )
+        if not ambiguous:
+            return m
+        reference = predicted
+        if reference is None and self._reference is not None and timestamp - self._reference[1] <= CONTINUITY_S:
+            reference = self._reference[0]
+        if reference is None:
+            raise MeasurementError(
+                "the board's half turn is ambiguous and there is no recent pose or prediction to resolve it",
+                "ambiguous",
+            )
+        resolved, why = resolve_half_turn(
+            self.camera, self.pattern, m, reference, pixel_sigma=self.pixel_sigma, refine=self.refine
+        )
+        if resolved is None:
+            raise MeasurementError(why, "ambiguous")
+        return resolved
+
+    def _both(self, frame: StereoFrame, rois) -> tuple[BoardDetection, BoardDetection] | BoardDetection:
         dl = self._detect(frame.left, rois[0])
         if not dl.ok:
             return dl
         dr = self._detect(frame.right, rois[1])
         if not dr.ok:
             return dr
-        return dl.corners, dr.corners
+        return dl, dr
 
 
 def _median(values: Array) -> float:
