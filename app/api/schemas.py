@@ -55,6 +55,7 @@ class PoseIn(Strict):
     T_camera_platform: Mat4 | None = None
     ordered: Annotated[bool, Field(strict=True)] = True
     images: Images | None = None
+    half_turn_ambiguous: Annotated[bool, Field(strict=True)] = False  # contract §7: maybe in reverse order
 
 
 class PosePatch(Strict):
@@ -325,6 +326,7 @@ class PoseOut(Out):
     T_camera_platform: Matrix4 | None = None
     ordered: bool | None = None
     images: dict[str, str] | None = None
+    half_turn_ambiguous: bool | None = None
 
 
 class CaptureMeasurementOut(Out):
@@ -332,6 +334,7 @@ class CaptureMeasurementOut(Out):
     pixel_sigma: float
     epipolar_rms_px: float
     reprojection_rms_px: float | None
+    half_turn: str | None = None  # "colours", "prediction" (the kinematics decided) or "ambiguous"
 
 
 class CapturedPoseOut(PoseOut):

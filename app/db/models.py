@@ -71,6 +71,7 @@ class PoseRow(Base):
     T_camera_platform: Mapped[list | None] = mapped_column(NullableJSON, nullable=True)
     ordered: Mapped[bool] = mapped_column(Boolean, default=True)
     images: Mapped[dict | None] = mapped_column(NullableJSON, nullable=True)  # {"left": path, "right": path}
+    half_turn_ambiguous: Mapped[bool | None] = mapped_column(Boolean, nullable=True)  # contract §7; None = false
     source: Mapped[str] = mapped_column(String(32), default="api")  # "api" or "capture"
     excluded: Mapped[bool] = mapped_column(Boolean, default=False)
     session: Mapped[SessionRow] = relationship(back_populates="poses")

@@ -24,8 +24,8 @@ from app.events import EventHub
 from app.numbers import finite_or_none
 from app.runtime import Runtime
 from app.supervisor import Mode
-from calib_core.errors import InputError
-from calib_core.vision.measure import MeasurementError, measure_pair
+from calib_core.errors import HybridCalError, InputError
+from calib_core.vision.measure import MeasurementError, measure_pair, resolve_half_turn
 from calib_core.vision.tracking import StereoFrame
 
 from . import planning
@@ -137,13 +137,33 @@ class CaptureService:
             last = now
             await asyncio.sleep(POLL_S)
 
-    def _measure_and_store(self, session_id: str, frame: StereoFrame, q: np.ndarray, p: np.ndarray) -> dict:
-        """Measure a grabbed stereo pair, keep its images, store the pose."""
-        robot = self.sessions.robot(session_id)
+    def _predicted_platform(self, session_id: str, robot, q: np.ndarray, p: np.ndarray) -> np.ndarray | None:
+        """``T_camera_platform`` the kinematics expect at the joints ``(q, p)`` with the session's
+        best estimate (its latest result, a quick solve, else the nominal), or None without one."""
         try:
-            m = measure_pair(
-                self.runtime.stereo, frame.left, frame.right, robot.pattern_rows, robot.pattern_cols, robot.pattern
-            )
+            est = self.sessions.estimate(session_id)
+            return robot.forward(q, p, est.T_a, est.T_b)
+        except (HybridCalError, Conflict):  # neither a result nor a nominal: nothing to predict with
+            return None
+
+    def _measure_and_store(self, session_id: str, frame: StereoFrame, q: np.ndarray, p: np.ndarray) -> dict:
+        """Measure a grabbed stereo pair, keep its images, store the pose.
+
+        A board whose half turn the colours cannot tell (contract §7) is resolved by the pose the
+        kinematics predict at the measured joints; if even that cannot decide, the pose is stored
+        with ``half_turn_ambiguous`` and the solve resolves it from the other poses."""
+        robot = self.sessions.robot(session_id)
+        args = (self.runtime.stereo, frame.left, frame.right, robot.pattern_rows, robot.pattern_cols, robot.pattern)
+        try:
+            m = measure_pair(*args, printed_face=robot.printed_face)
+            half_turn = "colours"
+            if m.half_turn_ambiguous:
+                predicted = self._predicted_platform(session_id, robot, q, p)
+                if predicted is not None:
+                    resolved, _ = resolve_half_turn(self.runtime.stereo, robot.pattern, m, predicted)
+                    m, half_turn = (resolved, "prediction") if resolved is not None else (m, "ambiguous")
+                else:
+                    half_turn = "ambiguous"
         except MeasurementError as exc:  # the request was fine: the camera did not see a usable board
             raise BoardNotMeasured(f"the stereo pair at this pose gives no board: {exc}") from None
         images = self._save_images(session_id, frame)
@@ -154,12 +174,15 @@ class CaptureService:
             "points_covariance": m.covariance.tolist(),
             "images": images,
         }
+        if m.half_turn_ambiguous:
+            pose["half_turn_ambiguous"] = True
         stored = self.sessions.add_pose(session_id, pose, source="capture")
         stored["measurement"] = {
             "T_camera_pattern": m.T_camera_pattern.tolist(),
             "pixel_sigma": m.pixel_sigma,
             "epipolar_rms_px": m.epipolar_rms_px,
             "reprojection_rms_px": finite_or_none(m.reprojection_rms_px),
+            "half_turn": half_turn,
         }
         return stored
 

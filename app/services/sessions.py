@@ -32,7 +32,16 @@ from calib_core.identification import calibrate
 from calib_core.robot import HybridRobot
 from calib_core.simulate import SimulationConfig
 
-POSE_FIELDS = ("q_serial", "q_parallel", "points_camera", "points_covariance", "T_camera_platform", "ordered", "images")
+POSE_FIELDS = (
+    "q_serial",
+    "q_parallel",
+    "points_camera",
+    "points_covariance",
+    "T_camera_platform",
+    "ordered",
+    "images",
+    "half_turn_ambiguous",
+)
 LIST_FIELDS = ("q_serial", "q_parallel", "ordered", "images")  # what a pose listing without ``full`` carries
 MAX_ID = 2**62  # SQLite integers are 64-bit: an index beyond cannot be stored, so it is simply unknown
 QUICK_ESTIMATE_POSES = 6  # from this many poses on, a quick solve beats the nominal values
@@ -162,7 +171,8 @@ class SessionService:
                         index=0 if last is None else last + 1,
                         source=source,
                         ordered=bool(pose.get("ordered", True)),
-                        **{k: pose.get(k) for k in POSE_FIELDS if k != "ordered"},
+                        **{k: pose.get(k) for k in POSE_FIELDS if k not in ("ordered", "half_turn_ambiguous")},
+                        half_turn_ambiguous=True if pose.get("half_turn_ambiguous") else None,
                     )
                     s.add(row)
                     s.flush()
