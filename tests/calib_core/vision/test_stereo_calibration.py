@@ -9,6 +9,7 @@ instead of queueing.
 
 from __future__ import annotations
 
+import json
 import shutil
 import subprocess
 
@@ -17,9 +18,16 @@ import numpy as np
 import pytest
 
 from calib_core.errors import InputError
+from calib_core.robot import pattern_grid
 from calib_core.vision.camera import StereoCamera
 from calib_core.vision.render import render_pair
-from calib_core.vision.stereo_calibration import MIN_PAIRS, find_pairs, format_stereo_report, stereo_calibrate
+from calib_core.vision.stereo_calibration import (
+    MIN_PAIRS,
+    find_pairs,
+    flag_outliers,
+    format_stereo_report,
+    stereo_calibrate,
+)
 
 from .vision_support import COLS, ENV, HYBRIDCAL, ROWS, SQUARE, assert_one_line_error, board_pose, in_both, run_cli
 
@@ -159,10 +167,88 @@ def test_cli_too_few_pairs(calibrated, tmp_path):
 
 
 def test_stereo_calibrate_refuses_bad_arguments(tmp_path):
-    with pytest.raises(InputError, match="half turn"):
+    # A board symmetric under a half turn is fine here (contract §7): the folder is what is wrong.
+    with pytest.raises(InputError, match="no image pairs"):
         stereo_calibrate(tmp_path, 6, 8, SQUARE)
+    with pytest.raises(InputError, match="at least 2"):
+        stereo_calibrate(tmp_path, 1, 8, SQUARE)
     with pytest.raises(InputError, match="square size"):
         stereo_calibrate(tmp_path, ROWS, COLS, 0.0)
+
+
+# ------------------------------------------------- any chessboard, half turns, outlier views
+SYM_ROWS, SYM_COLS = 7, 9  # 8 × 10 squares: the same after a half turn, colours never decide
+
+
+@pytest.fixture(scope="module")
+def symmetric_pairs(stereo, tmp_path_factory):
+    """9 pairs of a symmetric board, spun freely (so about half are read rotated), plus one pair
+    whose right image is shifted by 4 px (a moved board between the exposures): the outlier."""
+    d = tmp_path_factory.mktemp("symmetric")
+    rng = np.random.default_rng(7)
+    names = []
+    while len(names) < 10:
+        z = rng.uniform(550, 900)
+        tilt, axis, spin = np.radians(rng.uniform(20, 45)), rng.uniform(0, 2 * np.pi), rng.uniform(-np.pi, np.pi)
+        T = board_pose(rng.uniform(-20, 220), rng.uniform(-150, 150), z, spin=spin, tilt=tilt, tilt_axis=axis)
+        pattern = pattern_grid(SYM_ROWS, SYM_COLS, SQUARE)
+        X = pattern @ T[:3, :3].T + T[:3, 3]
+        left_px, right_px = stereo.project(X)
+        if not (stereo.in_image(left_px, 40).all() and stereo.in_image(right_px, 40).all()):
+            continue
+        left, right = render_pair(stereo, T, SYM_ROWS, SYM_COLS, SQUARE, rng=rng)
+        name = f"view{len(names):02d}"
+        if len(names) == 4:
+            right = np.roll(right, 4, axis=1)
+            name = "moved"
+        assert cv2.imwrite(str(d / f"{name}_left.png"), left)
+        assert cv2.imwrite(str(d / f"{name}_right.png"), right)
+        names.append(name)
+    return d, names
+
+
+def test_symmetric_board_calibrates_and_the_outlier_is_left_out(symmetric_pairs, stereo):
+    d, names = symmetric_pairs
+    cal = stereo_calibrate(d, SYM_ROWS, SYM_COLS, SQUARE)
+    assert set(cal.outliers) == {"moved"} and not cal.outliers_kept
+    assert "moved" not in cal.per_pair_rms_px and len(cal.per_pair_rms_px) == len(names) - 1
+    assert cal.skipped == {}
+    assert len(cal.half_turn_matched) == len(names)  # every view's right order was matched
+    assert cal.rms_px < 0.3 and cal.rms_left_px < 0.3 and cal.rms_right_px < 0.3
+    assert abs(cal.camera.baseline_mm / stereo.baseline_mm - 1) < 0.01
+    report = format_stereo_report(cal)
+    assert "moved" in report and "left out" in report and "per camera alone" in report
+    js = cal.to_json()
+    assert js["outliers"].keys() == {"moved"} and js["pairs_used"] == len(names) - 1
+
+
+def test_outlier_kept_on_request(symmetric_pairs):
+    d, names = symmetric_pairs
+    cal = stereo_calibrate(d, SYM_ROWS, SYM_COLS, SQUARE, keep_outliers=True)
+    assert set(cal.outliers) == {"moved"} and cal.outliers_kept
+    assert "moved" in cal.per_pair_rms_px and len(cal.per_pair_rms_px) == len(names)
+    assert "outlier (kept)" in format_stereo_report(cal)
+
+
+def test_outlier_rule():
+    """max(3 × median, median + 5 MAD): a spread-out set flags nothing, a lone far view is flagged."""
+    assert flag_outliers({f"v{i}": 0.1 + 0.01 * i for i in range(10)}) == {}
+    errors = {f"v{i}": 0.1 + 0.01 * (i % 3) for i in range(10)} | {"far": 0.35}
+    assert set(flag_outliers(errors)) == {"far"}
+    assert flag_outliers({"a": 0.1, "b": 5.0}) == {}  # too few views to judge
+
+
+def test_cli_json_report_and_keep_outliers(symmetric_pairs, tmp_path):
+    d, _ = symmetric_pairs
+    args = ["stereo-calibrate", d, "--rows", "7", "--cols", "9", "--square", "10", "-o", "S.yaml", "--json", "r.json"]
+    proc = run_cli([*args, "--keep-outliers"], tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    js = json.loads((tmp_path / "r.json").read_text())
+    assert js["outliers_kept"] is True and "moved" in js["per_view_rms_px"] and "moved" in js["outliers"]
+    assert js["baseline_mm"] > 0 and js["rms_px"]["left"] > 0
+    StereoCamera.load(tmp_path / "S.yaml")
+    proc = run_cli([*args[:-2], "--json", "missing/r.json"], tmp_path)
+    assert_one_line_error(proc, "json folder missing")
 
 
 # ----------------------------------------------------------------------------- find_pairs
