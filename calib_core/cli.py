@@ -115,7 +115,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
                 raise InputError(f"{path}: cannot write, the folder {folder} does not exist")
     data = simulate(robot, raw, cfg)
     if images is not None:
-        _write_images(images, cfg, data, board, Path(args.output), Path(truth_path))
+        _write_images(images, cfg, data, board, Path(args.output), Path(truth_path), printed_face=robot.printed_face)
     # The measurement file last (after every image and stereo.yaml): a failed run leaves none.
     write_json_atomic(args.output, data.measurements)
     write_json_atomic(truth_path, data.truth)
@@ -125,7 +125,9 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _write_images(images: Path, cfg, data, board: tuple[int, int, float], output: Path, truth: Path) -> None:
+def _write_images(
+    images: Path, cfg, data, board: tuple[int, int, float], output: Path, truth: Path, *, printed_face: str = "-z"
+) -> None:
     """Render every pose's stereo pair into ``images``, save the camera, and reference both.
 
     Adds ``"images": {"left", "right"}`` (relative to the measurement file's folder) to each pose
@@ -145,7 +147,7 @@ def _write_images(images: Path, cfg, data, board: tuple[int, int, float], output
     digits = max(3, len(str(cfg.n_poses - 1)))
     meas_dir, truth_dir = output.parent, truth.parent
     for i, (T, pose) in enumerate(zip(data.T_camera_platform, data.measurements["poses"], strict=True)):
-        pair = render_pair(cfg.view.stereo, T, rows, cols, square, rng=rng)
+        pair = render_pair(cfg.view.stereo, T, rows, cols, square, rng=rng, printed_face=printed_face)
         refs = {}
         for side, image in zip(("left", "right"), pair, strict=True):
             path = images / f"pose_{i:0{digits}d}_{side}.png"

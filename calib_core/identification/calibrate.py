@@ -225,14 +225,13 @@ def calibrate(
     try:
         return _calibrate_resolving(ms, method=method, init=init, robust=robust, on_iteration=on_iteration)
     except ConvergenceError:
-        face = _mirrored_face_explains(ms, method=method, init=init, robust=robust)
-        if face is None:
+        if not _mirrored_face_explains(ms, method=method, init=init, robust=robust):
             raise
-        other = "+z" if ms.robot.printed_face == "-z" else "-z"
         raise InputError(
-            f"the corners are mirrored relative to the pattern: the board is printed on the platform's {other} "
-            f"face, not {ms.robot.printed_face}; set pattern.printed_face to '{other}' and measure again "
-            f"(hybridcal measure/remeasure --printed-face {other})"
+            "the corners are mirrored relative to the pattern (they fit the kinematics only with every "
+            "pose's rows or columns reversed): they were measured with the wrong printed face; measure "
+            "again with the face the board is printed on (hybridcal measure/remeasure --printed-face -z|+z; "
+            f"this file's pattern.printed_face is '{ms.robot.printed_face}')"
         ) from None
 
 
@@ -247,12 +246,12 @@ def _calibrate_resolving(ms: MeasurementSet, *, on_iteration=None, **options) ->
     return result
 
 
-def _mirrored_face_explains(ms: MeasurementSet, **options) -> bool | None:
-    """True when the data fit with every pose's corners mirrored (columns or rows reversed): the
-    signature of a board measured with the wrong ``printed_face``. None when they do not either."""
+def _mirrored_face_explains(ms: MeasurementSet, **options) -> bool:
+    """Whether the data fit with every pose's corners mirrored (columns or rows reversed): the
+    signature of a board measured with the wrong ``printed_face``."""
     rows, cols = ms.robot.pattern_rows, ms.robot.pattern_cols
     if rows is None or cols is None or any(p.points_camera is None or not p.ordered for p in ms.poses):
-        return None
+        return False
     grid = np.arange(rows * cols).reshape(rows, cols)
     for perm in (grid[:, ::-1].ravel(), grid[::-1, :].ravel()):
         poses = tuple(
@@ -268,7 +267,7 @@ def _mirrored_face_explains(ms: MeasurementSet, **options) -> bool | None:
         except HybridCalError:
             continue
         return True
-    return None
+    return False
 
 
 def _check_options(ms: MeasurementSet, *, method: str, init: str, robust: str | None) -> None:

@@ -190,6 +190,33 @@ def _fixed_arm(m: dict, truth: dict) -> None:
         p["points_camera"] = robot.pattern_in_camera(T).tolist()
 
 
+def _fixed_triglide_ambiguous(m: dict) -> None:
+    """Every pose ambiguous, no nominal, and the triglide at one place (each pose's corners moved
+    by the platform's change of position, in its own fitted frame): reversing every pose is then
+    absorbed by a half turn of T_b, so the orders cannot be decided."""
+    from calib_core.formats import parse_robot
+    from calib_core.registration import umeyama
+
+    robot = parse_robot(m["robot"])
+    q0 = m["poses"][0]["q_parallel"]
+    P_new = robot.parallel.platform_position(np.asarray(q0))
+    for pose in m["poses"]:
+        P_old = robot.parallel.platform_position(np.asarray(pose["q_parallel"]))
+        Y = np.asarray(pose["points_camera"])
+        R = umeyama(robot.pattern, Y)[:3, :3]
+        pose["points_camera"] = (Y + R @ (P_new - P_old)).tolist()
+        pose["q_parallel"] = q0
+        pose["half_turn_ambiguous"] = True
+    m.pop("nominal", None)
+
+
+def _mirrored(m: dict) -> None:
+    rows, cols = m["robot"]["pattern"]["rows"], m["robot"]["pattern"]["cols"]
+    perm = np.arange(rows * cols).reshape(rows, cols)[:, ::-1].ravel()
+    for pose in m["poses"]:
+        pose["points_camera"] = np.asarray(pose["points_camera"])[perm].tolist()
+
+
 def _fixed_arm_file(d: Path, base: dict, truth: dict, name: str) -> list[str]:
     m = copy.deepcopy(base)
     _fixed_arm(m, truth)
@@ -264,6 +291,13 @@ CASES = [
     Case("unknown_method", _valid, ("--method",), extra_args=["--method", "newton"]),
     Case("robust_with_paper", _valid, ("points-ml",), extra_args=["--method", "paper", "--robust", "huber"]),
     Case("units_not_object", _edited(_set(["units"], "mm")), ("units",)),  # more such in test_formats
+    # Contract §7: the printed face and the half-turn flag.
+    Case("printed_face", _edited(_set(["robot", "pattern", "printed_face"], "z")), ("robot.pattern.printed_face",)),
+    Case(
+        "half_turn_not_bool", _edited(_set(["poses", 2, "half_turn_ambiguous"], 1)), ("poses[2].half_turn_ambiguous",)
+    ),
+    Case("half_turn_all_undecidable", _edited(_fixed_triglide_ambiguous), ("half turn",), code=3, sentinel=True),
+    Case("mirrored_face", _edited(_mirrored), ("printed_face",), sentinel=True),
     Case("output_folder_missing", _valid, ("missing_folder",), extra_args=["-o", "missing_folder/R.json"]),
     # The result must not be written (nor printed) when the run fails afterwards on the report.
     Case("report_unwritable", _valid, ("report",), extra_args=["--report", "missing_folder/report.txt"]),
@@ -276,6 +310,32 @@ CASES = [
     ),
 ]
 SENTINEL = '{"sentinel": "an earlier result"}\n'
+
+
+def test_calibrate_resolves_ambiguous_poses(sim, tmp_path, result_validator):
+    """A file whose poses are all flagged ambiguous, a random third of them reversed: exit 0, the
+    same T_a, T_b as the original, and ``poses_reversed`` naming exactly the reversed ones."""
+    d0, proc = sim
+    assert proc.returncode == 0, proc.stderr
+    base = json.loads((d0 / "X.json").read_text())
+    rng = np.random.default_rng(9)
+    flipped = sorted(int(i) for i in rng.choice(len(base["poses"]), size=10, replace=False))
+    for i, pose in enumerate(base["poses"]):
+        pose["half_turn_ambiguous"] = True
+        if i in flipped:
+            pose["points_camera"] = pose["points_camera"][::-1]
+    (tmp_path / "A.json").write_text(json.dumps(base))
+    runs = _run_all(
+        {
+            "a": (["calibrate", "A.json", "-o", "RA.json", "-q"], tmp_path),
+            "ref": (["calibrate", str(d0 / "X.json"), "-o", "R0.json", "-q"], tmp_path),
+        }
+    )
+    assert all(r.returncode == 0 for r in runs.values()), {k: r.stderr for k, r in runs.items()}
+    got, ref = (json.loads((tmp_path / n).read_text()) for n in ("RA.json", "R0.json"))
+    result_validator(got)
+    assert got["poses_reversed"] == flipped and ref["poses_reversed"] == []
+    assert np.allclose(got["xi_a"], ref["xi_a"], atol=1e-6) and np.allclose(got["xi_b"], ref["xi_b"], atol=1e-6)
 
 
 @pytest.fixture(scope="module")

@@ -190,3 +190,38 @@ def test_write_json_atomic_refuses_non_finite(tmp_path, value):
     assert not fresh.exists()
     assert existing.read_text() == '{"keep": true}\n'
     assert sorted(p.name for p in tmp_path.iterdir()) == ["existing.json"]
+
+
+# ------------------------------------------------------------------ contract §7: orientation
+def test_printed_face_defaults_to_minus_z_and_accepts_plus_z(raw_robot):
+    assert parse_robot(raw_robot).printed_face == "-z"
+    raw = copy.deepcopy(raw_robot)
+    raw["pattern"]["printed_face"] = "+z"
+    assert parse_robot(raw).printed_face == "+z"
+
+
+@pytest.mark.parametrize("face", ["z", "+Z", "", None, 1, ["-z"]])
+def test_bad_printed_face_is_one_clear_line(raw_robot, face):
+    raw = copy.deepcopy(raw_robot)
+    raw["pattern"]["printed_face"] = face
+    with pytest.raises(InputError, match=r"^robot\.pattern\.printed_face: expected '-z' or '\+z'") as exc:
+        parse_robot(raw)
+    assert "\n" not in str(exc.value)
+
+
+def test_half_turn_flag_is_parsed(valid):
+    m = _edit(valid, ["poses", 1, "half_turn_ambiguous"], True)
+    ms = parse_measurements(m)
+    assert ms.poses[1].half_turn_ambiguous and not ms.poses[0].half_turn_ambiguous
+
+
+@pytest.mark.parametrize("value", ["true", 1, None])
+def test_half_turn_flag_must_be_a_boolean(valid, value):
+    with pytest.raises(InputError, match=r"poses\[2\]\.half_turn_ambiguous: expected true or false"):
+        parse_measurements(_edit(valid, ["poses", 2, "half_turn_ambiguous"], value))
+
+
+def test_half_turn_flag_needs_ordered_points(valid):
+    m = _edit(_edit(valid, ["poses", 0, "half_turn_ambiguous"], True), ["poses", 0, "ordered"], False)
+    with pytest.raises(InputError, match=r"poses\[0\]\.half_turn_ambiguous: applies to ordered"):
+        parse_measurements(m)

@@ -150,6 +150,6 @@ def test_mirrored_corners_are_refused_as_the_wrong_printed_face(data):
     meas = {**sim.measurements, "poses": [dict(p) for p in sim.measurements["poses"]]}
     for p in meas["poses"]:
         p["points_camera"] = np.asarray(p["points_camera"])[perm].tolist()
-    with pytest.raises(InputError, match=r"printed_face.*'\+z'") as exc:
+    with pytest.raises(InputError, match=r"wrong printed face.*--printed-face") as exc:
         calibrate(parse_measurements(meas))
     assert "\n" not in str(exc.value)

@@ -187,3 +187,47 @@ def test_tracker_resolves_by_prediction_and_continuity_never_silently(stereo, mo
             5.0,
             None,
         )
+
+
+# ----------------------------------------------- a +z board from images to the calibration
+def test_plus_z_board_measured_and_calibrated_against_truth(stereo):
+    """The shipped robot with its board printed on +z and the camera on that side (the seed's
+    camera turned half round the serial base's y axis, 1.5 m further on): 10 poses rendered,
+    measured with printed_face '+z' and calibrated land near the truth (T_a's origin within 2 mm,
+    its rotation within 0.2°; the wrong order would be centimetres off, as below); measured with
+    the wrong face, calibrate says so in one line instead of failing on a large residual."""
+    from calib_core import se3
+    from calib_core.errors import InputError
+    from calib_core.formats import default_robot_description, parse_measurements, parse_robot
+    from calib_core.identification import calibrate
+    from calib_core.simulate import SimulationConfig, simulate
+
+    raw = default_robot_description()
+    raw["pattern"]["printed_face"] = "+z"
+    robot = parse_robot(raw)
+    flip = np.diag([-1.0, 1.0, -1.0, 1.0])
+    flip[2, 3] = 1500.0
+    cfg = SimulationConfig(n_poses=10, seed=8)
+    cfg.T_a = flip @ cfg.T_a
+    cfg.nominal = (flip @ cfg.nominal[0], cfg.nominal[1])
+    cfg.view = cfg.view.seen_by(stereo)
+    sim = simulate(robot, raw, cfg)
+    rng = np.random.default_rng(4)
+    measured = {"+z": [], "-z": []}
+    for T, pose in zip(sim.T_camera_platform, sim.measurements["poses"], strict=True):
+        left, right = render_pair(stereo, T, ROWS, COLS, SQUARE, rng=rng, printed_face="+z")
+        for face in measured:
+            m = measure_pair(stereo, left, right, ROWS, COLS, robot.pattern, printed_face=face)
+            measured[face].append({**pose, "points_camera": m.points_camera.tolist()})
+    truth_pts = robot.pattern_in_camera(sim.T_camera_platform)
+    got = np.array([p["points_camera"] for p in measured["+z"]])
+    assert np.median(np.linalg.norm(got - truth_pts, axis=2)) < 1.0  # §1 order
+
+    res = calibrate(parse_measurements({**sim.measurements, "poses": measured["+z"]}))
+    dt = np.linalg.norm(res.T_a[:3, 3] - cfg.T_a[:3, 3])
+    dr = np.linalg.norm(se3.log_so3(res.T_a[:3, :3] @ cfg.T_a[:3, :3].T))
+    assert dt < 2.0 and dr < np.radians(0.2), (dt, np.degrees(dr))
+
+    with pytest.raises(InputError, match=r"printed_face") as exc:
+        calibrate(parse_measurements({**sim.measurements, "poses": measured["-z"]}))
+    assert "\n" not in str(exc.value)
