@@ -201,6 +201,7 @@ def test_plus_z_board_measured_and_calibrated_against_truth(stereo):
     from calib_core.formats import default_robot_description, parse_measurements, parse_robot
     from calib_core.identification import calibrate
     from calib_core.simulate import SimulationConfig, simulate
+    from calib_core.workspace import ViewLimits
 
     raw = default_robot_description()
     raw["pattern"]["printed_face"] = "+z"
@@ -210,7 +211,7 @@ def test_plus_z_board_measured_and_calibrated_against_truth(stereo):
     cfg = SimulationConfig(n_poses=10, seed=8)
     cfg.T_a = flip @ cfg.T_a
     cfg.nominal = (flip @ cfg.nominal[0], cfg.nominal[1])
-    cfg.view = cfg.view.seen_by(stereo)
+    cfg.view = ViewLimits(max_tilt_deg=45.0).seen_by(stereo)  # squares the detector finds in both images
     sim = simulate(robot, raw, cfg)
     rng = np.random.default_rng(4)
     measured = {"+z": [], "-z": []}
