@@ -17,9 +17,12 @@ correct match moves every corner by about the same disparity, the reversed one b
 board's size.
 
 Views that fit far worse than the others (a moved board, a blurred or mis-detected image) are
-flagged by a robust rule on the stereo per-view RMS ``e``: ``e > max(3 · median(e), median(e) +
-5 · MAD(e))`` (``MAD`` scaled by 1.4826 to a standard deviation); they are left out and
-everything is calibrated again (once), unless ``keep_outliers``.
+flagged by a robust rule on the stereo per-view RMS ``e`` (px, both images): the worst view is
+held out, the rest calibrated again, and the view is an outlier when its ``e`` under that
+calibration exceeds ``max(3 · median(e), median(e) + 5 · MAD(e))`` of the others' (``MAD``
+scaled by 1.4826 to a standard deviation); repeated for the next worst while one is found and
+more than ``MIN_PAIRS`` views remain (:func:`find_outlier_views`). Outliers are left out of the
+result unless ``keep_outliers``.
 """
 
 from __future__ import annotations
@@ -67,8 +70,8 @@ class StereoCalibration:
             "R": c.R.tolist(),
             "T": np.ravel(c.T).tolist(),
             "per_view_rms_px": {n: {"left": el, "right": er} for n, (el, er) in self.per_pair_rms_px.items()},
-            "outlier_rule": f"stereo per-view RMS > max({OUTLIER_MEDIAN_FACTOR:g} x median, median + "
-            f"{OUTLIER_MADS:g} x 1.4826 MAD)",
+            "outlier_rule": f"the worst view's stereo RMS, under the calibration without it, > max("
+            f"{OUTLIER_MEDIAN_FACTOR:g} x median, median + {OUTLIER_MADS:g} x 1.4826 MAD) of the other views'",
             "outliers": self.outliers,
             "outliers_kept": self.outliers_kept,
             "skipped": self.skipped,
@@ -110,19 +113,65 @@ def match_right_order(left: np.ndarray, right: np.ndarray, rows: int, cols: int)
     return options[int(np.argmin(spread))].reshape(-1, 2).copy()
 
 
-def flag_outliers(errors: dict[str, float]) -> dict[str, str]:
-    """Views whose stereo RMS ``e`` exceeds ``max(3 · median, median + 5 · 1.4826 · MAD)``: name -> why."""
-    if len(errors) < 3:
-        return {}
-    e = np.array(list(errors.values()))
+def outlier_limit(errors) -> float:
+    """``max(3 · median(e), median(e) + 5 · MAD(e))`` of per-view errors ``e`` (px), MAD scaled by
+    1.4826 (a standard deviation for Gaussian errors)."""
+    e = np.asarray(list(errors), float)
     med = float(np.median(e))
     mad = 1.4826 * float(np.median(np.abs(e - med)))
-    limit = max(OUTLIER_MEDIAN_FACTOR * med, med + OUTLIER_MADS * mad)
-    return {
-        n: f"reprojection RMS {v:.3f} px is {v / med:.1f}× the median view's {med:.3f} px (limit {limit:.3f} px)"
-        for n, v in errors.items()
-        if v > limit
-    }
+    return max(OUTLIER_MEDIAN_FACTOR * med, med + OUTLIER_MADS * mad)
+
+
+def view_error(el: float, er: float) -> float:
+    """One view's stereo RMS (px) from its left and right images' RMS."""
+    return float(np.sqrt((el**2 + er**2) / 2))
+
+
+def heldout_view_error(camera: StereoCamera, pattern: np.ndarray, left: np.ndarray, right: np.ndarray) -> tuple:
+    """``(left RMS, right RMS)`` px of a view under a calibration it took no part in: the board
+    pose fitted to both images with the camera (intrinsics, ``R``, ``T``) held fixed."""
+    from scipy.optimize import least_squares
+
+    obj = pattern.astype(np.float64)
+    lp, rp = left.reshape(-1, 2).astype(np.float64), right.reshape(-1, 2).astype(np.float64)
+    _, rvec, tvec = cv2.solvePnP(obj, lp, camera.M1, camera.D1)
+
+    def residuals(x):
+        pl, _ = cv2.projectPoints(obj, x[:3], x[3:], camera.M1, camera.D1)
+        R_r = camera.R @ cv2.Rodrigues(x[:3])[0]
+        pr, _ = cv2.projectPoints(obj, cv2.Rodrigues(R_r)[0], camera.R @ x[3:] + camera.T, camera.M2, camera.D2)
+        return np.concatenate([(pl.reshape(-1, 2) - lp).ravel(), (pr.reshape(-1, 2) - rp).ravel()])
+
+    r = least_squares(residuals, np.concatenate([rvec.ravel(), tvec.ravel()]), method="lm").fun.reshape(2, -1, 2)
+    return float(np.sqrt(np.mean(np.sum(r[0] ** 2, axis=1)))), float(np.sqrt(np.mean(np.sum(r[1] ** 2, axis=1))))
+
+
+def find_outlier_views(views: dict, pattern: np.ndarray, size, fit: tuple) -> tuple[dict[str, str], tuple]:
+    """Views that fit far worse than the others, and the calibration without them.
+
+    The worst view of the current fit is held out and the rest calibrated again; it is an outlier
+    when its error under that calibration (:func:`heldout_view_error`) exceeds
+    :func:`outlier_limit` of the others' errors in it — judged against a fit it did not pull
+    towards itself (a moved board drags ``R``, ``T`` and inflates every view's error). Repeated
+    for the next worst while the view is an outlier and more than ``MIN_PAIRS`` views remain.
+    """
+    current, flagged = dict(views), {}
+    while len(current) > MIN_PAIRS:
+        errors = {n: view_error(*e) for n, e in fit[2].items()}
+        worst = max(errors, key=errors.get)
+        rest = {n: v for n, v in current.items() if n != worst}
+        refit = _calibrate_views(rest, pattern, size)
+        held = view_error(*heldout_view_error(refit[0], pattern, *views[worst]))
+        others = [view_error(*e) for e in refit[2].values()]
+        limit = outlier_limit(others)
+        if held <= limit:
+            break
+        flagged[worst] = (
+            f"reprojection RMS {held:.3f} px under the calibration without it, {held / np.median(others):.1f}× "
+            f"the median view's {np.median(others):.3f} px (limit {limit:.3f} px)"
+        )
+        current, fit = rest, refit
+    return flagged, fit
 
 
 def stereo_calibrate(
@@ -139,9 +188,8 @@ def stereo_calibrate(
 
     ``detector``: ``classic`` (default; with the one-shot adaptive retry) gives ≈ 0.04 px corners on
     our rendered boards against ≈ 0.1 px for ``sb`` (docs/vision.md), which shows up directly in
-    the principal points. Views flagged as outliers (module docstring) are left out and the
-    calibration is run again, unless ``keep_outliers`` (or fewer than ``MIN_PAIRS`` would remain:
-    then they are kept, and said so).
+    the principal points. Views flagged as outliers (module docstring) are left out of the
+    result, unless ``keep_outliers``.
     """
     check_board(rows, cols, symmetric_ok=True)
     if not square_mm > 0:
@@ -175,19 +223,11 @@ def stereo_calibrate(
             f"at least {MIN_PAIRS} are needed"
         )
     result = _calibrate_views(views, pattern, size)
-    outliers = flag_outliers({n: float(np.sqrt((el**2 + er**2) / 2)) for n, (el, er) in result[2].items()})
-    kept = keep_outliers
+    outliers, without = find_outlier_views(views, pattern, size, result)
     if outliers and not keep_outliers:
-        if len(views) - len(outliers) >= MIN_PAIRS:
-            result = _calibrate_views({n: v for n, v in views.items() if n not in outliers}, pattern, size)
-        else:
-            kept = True
-            outliers = {
-                n: why + f" (kept: leaving it out would leave fewer than {MIN_PAIRS} pairs)"
-                for n, why in outliers.items()
-            }
+        result = without
     camera, rms, per_pair, rms_l, rms_r = result
-    return StereoCalibration(camera, rms, per_pair, skipped, rms_l, rms_r, outliers, kept, tuple(matched))
+    return StereoCalibration(camera, rms, per_pair, skipped, rms_l, rms_r, outliers, keep_outliers, tuple(matched))
 
 
 def _calibrate_views(views: dict, pattern: np.ndarray, size) -> tuple:
@@ -234,9 +274,9 @@ def format_stereo_report(cal: StereoCalibration) -> str:
     for name, why in cal.skipped.items():
         lines.append(f"    {name:<24} skipped: {why}")
     if cal.outliers:
-        rule = f"max({OUTLIER_MEDIAN_FACTOR:g} × median, median + {OUTLIER_MADS:g} × MAD)"
-        what = "kept in the calibration" if cal.outliers_kept else "left out and calibrated again"
-        lines.append(f"  {len(cal.outliers)} view(s) fit far worse than the others (RMS > {rule}): {what}")
+        rule = f"max({OUTLIER_MEDIAN_FACTOR:g} × median, median + {OUTLIER_MADS:g} × MAD) of the others"
+        what = "kept (--keep-outliers)" if cal.outliers_kept else "left out, calibrated without them"
+        lines.append(f"  {len(cal.outliers)} view(s) fit far worse than the others (held-out RMS > {rule}): {what}")
     if cal.half_turn_matched:
         lines.append(
             f"  {len(cal.half_turn_matched)} view(s) with an undecidable half turn: right order matched to the left"

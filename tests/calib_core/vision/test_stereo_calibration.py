@@ -24,8 +24,8 @@ from calib_core.vision.render import render_pair
 from calib_core.vision.stereo_calibration import (
     MIN_PAIRS,
     find_pairs,
-    flag_outliers,
     format_stereo_report,
+    outlier_limit,
     stereo_calibrate,
 )
 
@@ -183,7 +183,7 @@ SYM_ROWS, SYM_COLS = 7, 9  # 8 × 10 squares: the same after a half turn, colour
 @pytest.fixture(scope="module")
 def symmetric_pairs(stereo, tmp_path_factory):
     """9 pairs of a symmetric board, spun freely (so about half are read rotated), plus one pair
-    whose right image is shifted by 4 px (a moved board between the exposures): the outlier."""
+    whose right image is shifted 4 px down (the board moved between the exposures): the outlier."""
     d = tmp_path_factory.mktemp("symmetric")
     rng = np.random.default_rng(7)
     names = []
@@ -199,7 +199,7 @@ def symmetric_pairs(stereo, tmp_path_factory):
         left, right = render_pair(stereo, T, SYM_ROWS, SYM_COLS, SQUARE, rng=rng)
         name = f"view{len(names):02d}"
         if len(names) == 4:
-            right = np.roll(right, 4, axis=1)
+            right = np.roll(right, 4, axis=0)  # 4 px down: off the epipolar lines, no depth explains it
             name = "moved"
         assert cv2.imwrite(str(d / f"{name}_left.png"), left)
         assert cv2.imwrite(str(d / f"{name}_right.png"), right)
@@ -230,12 +230,11 @@ def test_outlier_kept_on_request(symmetric_pairs):
     assert "outlier (kept)" in format_stereo_report(cal)
 
 
-def test_outlier_rule():
-    """max(3 × median, median + 5 MAD): a spread-out set flags nothing, a lone far view is flagged."""
-    assert flag_outliers({f"v{i}": 0.1 + 0.01 * i for i in range(10)}) == {}
-    errors = {f"v{i}": 0.1 + 0.01 * (i % 3) for i in range(10)} | {"far": 0.35}
-    assert set(flag_outliers(errors)) == {"far"}
-    assert flag_outliers({"a": 0.1, "b": 5.0}) == {}  # too few views to judge
+def test_outlier_limit():
+    """max(3 × median, median + 5 MAD): the MAD term wins for spread-out errors, 3 × median otherwise."""
+    assert outlier_limit([0.1] * 9) == pytest.approx(0.3)
+    spread = [0.1, 0.2, 0.3, 0.4, 0.5]
+    assert outlier_limit(spread) == pytest.approx(0.3 + 5 * 1.4826 * 0.1)
 
 
 def test_cli_json_report_and_keep_outliers(symmetric_pairs, tmp_path):
