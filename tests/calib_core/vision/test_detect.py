@@ -142,16 +142,23 @@ def test_a_half_turned_image_is_read_in_its_own_pattern_order(sweep, stereo):
         assert np.linalg.norm(det.corners - ([w - 1, h - 1] - truth), axis=1).max() < TOL_PX
 
 
-def test_undecidable_colours_are_reported_ambiguous(sweep):
-    """Paint the two corner squares the same grey: the order cannot be told, status 'ambiguous'."""
-    image, truth = sweep[0]["images"][0].copy(), sweep[0]["truth"][0]
+def _corner_squares(truth):
     g = truth.reshape(ROWS, COLS, 2)
     c0 = g[0, 0] - 0.5 * (g[0, 1] - g[0, 0]) - 0.5 * (g[1, 0] - g[0, 0])
     c1 = g[-1, -1] + 0.5 * (g[-1, -1] - g[-1, -2]) + 0.5 * (g[-1, -1] - g[-2, -1])
-    for c in (c0, c1):
+    return c0, c1
+
+
+def test_grey_corner_squares_still_decided_by_the_inner_corners(sweep):
+    """Paint the two corner squares the same grey: the inner corners' colours still tell the half
+    turn (contract §1's rule, voted by every corner), so the order is the §1 one, not ambiguous.
+    (Boards the colours cannot decide are in test_orientation.py.)"""
+    image, truth = sweep[0]["images"][0].copy(), sweep[0]["truth"][0]
+    for c in _corner_squares(truth):
         cv2.circle(image, (round(c[0]), round(c[1])), 6, 125, -1)
-    assert detect_board(image, ROWS, COLS).ok is False
-    assert detect_board(image, ROWS, COLS).status == "ambiguous"
+    det = detect_board(image, ROWS, COLS)
+    assert det.ok and not det.ambiguous, det.reason
+    assert np.linalg.norm(det.corners - truth, axis=1).max() < TOL_PX
 
 
 # ------------------------------------------------------------------------- board shapes
