@@ -333,7 +333,7 @@ def test_calibrate_resolves_ambiguous_poses(sim, tmp_path, result_validator):
     )
     assert all(r.returncode == 0 for r in runs.values()), {k: r.stderr for k, r in runs.items()}
     got, ref = (json.loads((tmp_path / n).read_text()) for n in ("RA.json", "R0.json"))
-    result_validator(got)
+    result_validator.validate(got)
     assert got["poses_reversed"] == flipped and ref["poses_reversed"] == []
     assert np.allclose(got["xi_a"], ref["xi_a"], atol=1e-6) and np.allclose(got["xi_b"], ref["xi_b"], atol=1e-6)
 
