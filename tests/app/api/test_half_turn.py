@@ -101,7 +101,7 @@ def test_bad_half_turn_flag_is_422_and_stores_nothing(service, edit, words):
     edit(pose)
     r = service.post(f"/calibrations/{sid}/poses", role="technician", json=pose)
     assert r.status_code == 422, r.text
-    assert words in r.json()["detail"] and {"detail", "code"} <= r.json().keys()
+    assert words in str(r.json()["detail"]) and {"detail", "code"} <= r.json().keys()
     assert service.get(f"/calibrations/{sid}").json()["pose_count"] == 0
 
 
