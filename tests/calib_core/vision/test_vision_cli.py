@@ -163,6 +163,9 @@ def bad_inputs(simulated, tmp_path_factory):
         "measure: stereo file with NaN": measure(stereo="nan.yaml"),
         "measure: stereo file is a PNG": measure(stereo="picture.yaml"),
         "measure: symmetric board": measure(board=["--rows", "6", "--cols", "8", "--square", "10"]),
+        "measure: unknown printed face": [*measure(), "--printed-face", "z"],
+        "remeasure: unknown printed face": [*remeasure(good_meas), "--printed-face", "front"],
+        "stereo-calibrate: json folder missing": [*stereo_calibrate("cal_blank"), "--json", "nowhere/r.json"],
         "remeasure: text file as an image": remeasure(text_meas),
         "remeasure: image of another size": remeasure(small_meas),
         "remeasure: no board (blank pairs)": remeasure(blank_meas),
@@ -203,6 +206,9 @@ BAD_CASES = [
     "measure: stereo file with NaN",
     "measure: stereo file is a PNG",
     "measure: symmetric board",
+    "measure: unknown printed face",
+    "remeasure: unknown printed face",
+    "stereo-calibrate: json folder missing",
     "remeasure: text file as an image",
     "remeasure: image of another size",
     "remeasure: no board (blank pairs)",
@@ -222,6 +228,9 @@ EXPECTED_FRAGMENT = {
     "measure: stereo file with NaN": "non-finite",
     "measure: stereo file is a PNG": "picture.yaml",
     "measure: symmetric board": "half turn",
+    "measure: unknown printed face": "--printed-face",
+    "remeasure: unknown printed face": "--printed-face",
+    "stereo-calibrate: json folder missing": "nowhere",
     "remeasure: text file as an image": "not an image",
     "remeasure: image of another size": "640×480",
     "remeasure: no board (blank pairs)": "",
@@ -252,6 +261,7 @@ def test_measure_a_good_pair(bad_inputs, simulated, stereo):
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout == "" and proc.stderr == ""
     out = json.loads((d / "out.json").read_text())
+    assert out["half_turn_ambiguous"] is False  # contract §7: the colours decided
     pts = np.array(out["points_camera"])
     T = np.array(out["T_camera_pattern"])
     cov = np.array(out["points_covariance"])
