@@ -56,6 +56,7 @@ class StereoCalibration:
     outliers: dict[str, str] = field(default_factory=dict)  # name -> why flagged (left out unless kept)
     outliers_kept: bool = False
     half_turn_matched: tuple[str, ...] = ()  # views whose right order was matched geometrically
+    outlier_rms_px: dict[str, float] = field(default_factory=dict)  # name -> held-out stereo RMS
 
     def to_json(self) -> dict:
         """The report as JSON (mm, px): per-camera and stereo RMS, baseline, per-view errors, views left out."""
@@ -73,6 +74,7 @@ class StereoCalibration:
             "outlier_rule": f"the worst view's stereo RMS, under the calibration without it, > max("
             f"{OUTLIER_MEDIAN_FACTOR:g} x median, median + {OUTLIER_MADS:g} x 1.4826 MAD) of the other views'",
             "outliers": self.outliers,
+            "outlier_rms_px": self.outlier_rms_px,
             "outliers_kept": self.outliers_kept,
             "skipped": self.skipped,
             "half_turn_matched": list(self.half_turn_matched),
@@ -146,8 +148,9 @@ def heldout_view_error(camera: StereoCamera, pattern: np.ndarray, left: np.ndarr
     return float(np.sqrt(np.mean(np.sum(r[0] ** 2, axis=1)))), float(np.sqrt(np.mean(np.sum(r[1] ** 2, axis=1))))
 
 
-def find_outlier_views(views: dict, pattern: np.ndarray, size, fit: tuple) -> tuple[dict[str, str], tuple]:
-    """Views that fit far worse than the others, and the calibration without them.
+def find_outlier_views(views: dict, pattern: np.ndarray, size, fit: tuple) -> tuple[dict[str, str], dict, tuple]:
+    """Views that fit far worse than the others (name -> why), their held-out RMS (px), and the
+    calibration without them.
 
     The worst view of the current fit is held out and the rest calibrated again; it is an outlier
     when its error under that calibration (:func:`heldout_view_error`) exceeds
@@ -155,7 +158,7 @@ def find_outlier_views(views: dict, pattern: np.ndarray, size, fit: tuple) -> tu
     towards itself (a moved board drags ``R``, ``T`` and inflates every view's error). Repeated
     for the next worst while the view is an outlier and more than ``MIN_PAIRS`` views remain.
     """
-    current, flagged = dict(views), {}
+    current, flagged, held_rms = dict(views), {}, {}
     while len(current) > MIN_PAIRS:
         errors = {n: view_error(*e) for n, e in fit[2].items()}
         worst = max(errors, key=errors.get)
@@ -170,8 +173,9 @@ def find_outlier_views(views: dict, pattern: np.ndarray, size, fit: tuple) -> tu
             f"reprojection RMS {held:.3f} px under the calibration without it, {held / np.median(others):.1f}× "
             f"the median view's {np.median(others):.3f} px (limit {limit:.3f} px)"
         )
+        held_rms[worst] = held
         current, fit = rest, refit
-    return flagged, fit
+    return flagged, held_rms, fit
 
 
 def stereo_calibrate(
@@ -223,11 +227,13 @@ def stereo_calibrate(
             f"at least {MIN_PAIRS} are needed"
         )
     result = _calibrate_views(views, pattern, size)
-    outliers, without = find_outlier_views(views, pattern, size, result)
+    outliers, outlier_rms, without = find_outlier_views(views, pattern, size, result)
     if outliers and not keep_outliers:
         result = without
     camera, rms, per_pair, rms_l, rms_r = result
-    return StereoCalibration(camera, rms, per_pair, skipped, rms_l, rms_r, outliers, keep_outliers, tuple(matched))
+    return StereoCalibration(
+        camera, rms, per_pair, skipped, rms_l, rms_r, outliers, keep_outliers, tuple(matched), outlier_rms
+    )
 
 
 def _calibrate_views(views: dict, pattern: np.ndarray, size) -> tuple:

@@ -220,6 +220,7 @@ def test_symmetric_board_calibrates_and_the_outlier_is_left_out(symmetric_pairs,
     assert "moved" in report and "left out" in report and "per camera alone" in report
     js = cal.to_json()
     assert js["outliers"].keys() == {"moved"} and js["pairs_used"] == len(names) - 1
+    assert js["outlier_rms_px"]["moved"] > 3 * np.median([v["left"] for v in js["per_view_rms_px"].values()])
 
 
 def test_outlier_kept_on_request(symmetric_pairs):
