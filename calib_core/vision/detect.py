@@ -12,12 +12,12 @@ the grid starting at any corner; we fix it in two steps that never guess:
 2. The half turn, by the colours. With one square count even and the other odd (e.g. 7 × 10) a
    half turn swaps the colours: every inner corner's (−x, −y)/(+x, +y) diagonal is dark when
    ``i + j`` is even (the vote of all corners), and the corner square beyond point 0 is black,
-   the one beyond the last point white. If both say "reversed", the order is reversed; if they
-   disagree or are too faint the colours do not decide. Then (and always on boards whose square
-   counts are both even or both odd, symmetric under a half turn) the corners come in a
-   geometric convention (point 0 is the end of the grid nearer the image's top) with
-   ``ambiguous=True``: the caller resolves it (the other image, the robot's kinematics, the last
-   tracked pose), never by chance.
+   the one beyond the last point white. One witness, or two that agree, decide; if they
+   contradict each other or neither is clear, the colours do not decide. Then (and always on
+   boards whose square counts are both even or both odd, symmetric under a half turn) the
+   corners come in a geometric convention (point 0 is the end of the grid nearer the image's
+   top) with ``ambiguous=True``: the caller resolves it (the other image, the robot's
+   kinematics, the last tracked pose), never by chance.
 
 Detectors: ``classic`` = ``cv2.findChessboardCorners`` + ``cv2.cornerSubPix`` (fast);
 ``sb`` = ``cv2.findChessboardCornersSB`` (~30–90× slower; on our rendered boards *less* accurate than
@@ -209,6 +209,7 @@ def detect_board(
     """
     if detector not in DETECTORS:
         raise InputError(f"unknown detector {detector!r}: choose one of {', '.join(DETECTORS)}")
+    check_printed_face(printed_face)
     gray = as_gray(image)
     h, w = gray.shape
     x0 = y0 = 0
