@@ -77,7 +77,9 @@ class Runtime:
         self.stereo = self.hardware.camera.camera
         self.last_track: TrackedPose | None = None
         if self.stepped:
-            self._tracking = InProcessTracking(self.hardware.camera, self.robot, self._observe_track)
+            self._tracking = InProcessTracking(
+                self.hardware.camera, self.robot, self._observe_track, predict=self.predicted_platform
+            )
         else:
             spec = WorkerSpec(
                 self.robot_description, T_a_true.tolist(), T_b_true.tolist(), self.robot.serial.dof, TRACK_HZ
@@ -222,6 +224,15 @@ class Runtime:
         for t in threads:
             t.join(timeout=self.STOP_JOIN_S)
         self._tracking.stop()
+
+    def predicted_platform(self):
+        """``T_camera_platform`` (4, 4) the kinematics expect at the robot's joints now with the
+        calibration in force, or None without one (it resolves ambiguous half turns in tracking)."""
+        cal = self.supervisor.calibration
+        if cal is None:
+            return None
+        q, p = self.hardware.robot.joints()
+        return self.robot.forward(np.asarray(q, float), np.asarray(p, float), cal.T_a, cal.T_b)
 
     def tracked_pose(self, max_age_s: float = 0.2):
         """The last valid tracked platform pose (4, 4) if it is recent, else None."""

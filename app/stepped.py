@@ -42,10 +42,20 @@ class SteppedClock:
 class InProcessTracking:
     """Tracking of the simulated camera's frames in the stepping thread: :meth:`frame` grabs a
     pair, tracks it with :class:`calib_core.vision.tracking.Tracker` and hands the pose (stamped
-    with the frame's time) to ``on_pose``. ``alive`` False: the camera delivers nothing."""
+    with the frame's time) to ``on_pose``. ``alive`` False: the camera delivers nothing.
+    ``predict()``: the platform pose the kinematics expect now (or None); it resolves a board
+    whose half turn the colours cannot tell (contract §7)."""
 
-    def __init__(self, camera, robot: HybridRobot, on_pose: Callable[[TrackedPose], None]):
+    def __init__(
+        self,
+        camera,
+        robot: HybridRobot,
+        on_pose: Callable[[TrackedPose], None],
+        *,
+        predict: Callable[[], object] | None = None,
+    ):
         self.camera, self.on_pose = camera, on_pose
+        self.predict = predict  # T_camera_platform the kinematics expect now, or None: resolves half turns
         self.tracker = Tracker(
             camera.camera, robot.pattern, robot.pattern_rows, robot.pattern_cols, printed_face=robot.printed_face
         )
@@ -60,6 +70,6 @@ class InProcessTracking:
         frame = self.camera.grab()
         if frame is None:  # a dead camera: no pose, tracking goes stale
             return
-        pose = self.tracker.process(frame)
+        pose = self.tracker.process(frame, predicted=self.predict)  # evaluated only for an ambiguous board
         self.frame_seconds = [*self.frame_seconds[-99:], time.perf_counter() - t0]
         self.on_pose(pose)

@@ -253,11 +253,14 @@ class Tracker:
             img, self.rows, self.cols, detector=self.detector, roi=roi, thorough=False, printed_face=self.printed_face
         )
 
-    def process(self, frame: StereoFrame, *, predicted: Array | None = None) -> TrackedPose:
+    def process(
+        self, frame: StereoFrame, *, predicted: Array | Callable[[], Array | None] | None = None
+    ) -> TrackedPose:
         """The platform pose in one frame (or why there is none).
 
         ``predicted``: the ``T_camera_platform`` (4, 4) the caller expects (e.g. the kinematics
-        with the calibration in force); it resolves a detection whose half turn is ambiguous."""
+        with the calibration in force), or a callable giving it (evaluated only when needed); it
+        resolves a detection whose half turn is ambiguous."""
         attempts = []
         pred = self._predicted(frame.left, frame.right)
         if pred is not None:
@@ -304,7 +307,7 @@ class Tracker:
         )
         if not ambiguous:
             return m
-        reference = predicted
+        reference = predicted() if callable(predicted) else predicted
         if reference is None and self._reference is not None and timestamp - self._reference[1] <= CONTINUITY_S:
             reference = self._reference[0]
         if reference is None:

@@ -164,7 +164,7 @@ def test_tracker_resolves_by_prediction_and_continuity_never_silently(stereo, mo
     lost = tracker.process(frames[0])
     assert not lost.valid and lost.status == "ambiguous"
 
-    got = tracker.process(frames[0], predicted=T0 @ np.diag([1, 1, 1, 1.0]))
+    got = tracker.process(frames[0], predicted=lambda: T0)  # a callable: evaluated only when needed
     assert got.valid
     dt, dr = pose_error(got.T_camera_platform, T0)
     assert dt < 1.0 and dr < np.radians(0.5)
