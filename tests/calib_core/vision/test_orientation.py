@@ -163,6 +163,10 @@ def test_tracker_resolves_by_prediction_and_continuity_never_silently(stereo, mo
 
     lost = tracker.process(frames[0])
     assert not lost.valid and lost.status == "ambiguous"
+    sideways = T0.copy()
+    sideways[:3, :3] = T0[:3, :3] @ _rot_z(np.radians(90))  # decides neither order
+    lost = tracker.process(frames[0], predicted=sideways)
+    assert not lost.valid and lost.status == "ambiguous" and "neither order" in lost.reason
 
     got = tracker.process(frames[0], predicted=lambda: T0)  # a callable: evaluated only when needed
     assert got.valid
