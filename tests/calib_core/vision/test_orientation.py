@@ -15,6 +15,7 @@ import pytest
 from calib_core.robot import pattern_grid
 from calib_core.vision import measure as measure_module
 from calib_core.vision import tracking as tracking_module
+from calib_core.vision.camera import StereoCamera
 from calib_core.vision.detect import detect_board
 from calib_core.vision.measure import MeasurementError, align_half_turns, half_turn, measure_pair, resolve_half_turn
 from calib_core.vision.render import render_pair
@@ -236,3 +237,37 @@ def test_plus_z_board_measured_and_calibrated_against_truth(stereo):
     with pytest.raises(InputError, match=r"printed_face") as exc:
         calibrate(parse_measurements({**sim.measurements, "poses": measured["-z"]}))
     assert "\n" not in str(exc.value)
+
+
+def test_remeasured_ambiguous_pairs_are_resolved_by_calibrate(simulated, stereo, monkeypatch):
+    """From images to the result: every pair of the simulated set measured as ambiguous (every
+    other pose read rotated by a half turn), written with ``"half_turn_ambiguous": true`` by
+    remeasure, and calibrate takes exactly those poses reversed and lands near the truth (T_a's
+    origin within 2 mm)."""
+    import json
+
+    from calib_core.formats import default_robot, parse_measurements
+    from calib_core.identification import calibrate
+    from calib_core.vision.measure import remeasure_poses
+
+    real = detect_board
+    calls = {"n": 0}
+
+    def fake(image, rows, cols, **kw):  # pose i: left then right; odd poses read rotated
+        det = real(image, rows, cols, **kw)
+        pose = calls["n"] // 2
+        calls["n"] += 1
+        corners = half_turn(det.corners) if pose % 2 else det.corners
+        return dataclasses.replace(det, corners=corners, ambiguous=True)
+
+    monkeypatch.setattr(measure_module, "detect_board", fake)
+    meas = json.loads(simulated["measurements"].read_text())
+    robot = default_robot()
+    out, failed = remeasure_poses(
+        meas, simulated["dir"], StereoCamera.load(simulated["stereo"]), robot.pattern, ROWS, COLS
+    )
+    assert not failed and all(p["half_turn_ambiguous"] is True for p in out["poses"])
+    res = calibrate(parse_measurements(out))
+    assert res.poses_reversed == list(range(1, len(out["poses"]), 2))
+    T_a_true = np.asarray(simulated["truth"]["T_a"])
+    assert np.linalg.norm(res.T_a[:3, 3] - T_a_true[:3, 3]) < 2.0
