@@ -268,7 +268,8 @@ def measure_pair(
             )
     dl = detect_board(left_image, rows, cols, detector=detector, printed_face=printed_face)
     dr = detect_board(right_image, rows, cols, detector=detector, printed_face=printed_face)
-    _require(dl, "left"), _require(dr, "right")
+    _require(dl, "left")
+    _require(dr, "right")
     left, right, ambiguous = align_half_turns(camera, dl, dr)
     m = measure_detections(
         camera, pattern, left, right, pixel_sigma=pixel_sigma, refine=refine, half_turn_ambiguous=ambiguous
