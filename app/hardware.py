@@ -151,7 +151,13 @@ class SimulatedImages:
         # A ChArUco board, with the simulated hands over it (polygons, board mm); else the chessboard.
         texture = None if model.charuco is None else charuco_texture(model.charuco, occluders=tuple(occluders))
         self._renderer = LiveRenderer(
-            camera, model.pattern_rows, model.pattern_cols, square, seed=seed, texture=texture
+            camera,
+            model.pattern_rows,
+            model.pattern_cols,
+            square,
+            seed=seed,
+            texture=texture,
+            printed_face=model.printed_face,
         )
         self._view = IN_IMAGES.seen_by(camera)
         w, h = camera.image_size

@@ -36,6 +36,9 @@ FLANGE_RIGID_TOLERANCE = 1e-4
 ``T_base_flange``: robot controllers print rotations to 5–6 decimals (or from float32
 quaternions), so 1e-4 accepts their rounding and still refuses anything that is not a rotation
 (a 0.01 % scale or shear is refused). Accepted matrices are projected onto SO(3)."""
+
+PRINTED_FACES = ("-z", "+z")
+"""``pattern.printed_face`` (contract §7): the platform side the board is printed on."""
 DEFAULT_ROBOT = "scorbot_er4u_triglide.json"
 """The robot description shipped in ``calib_core/data`` (see docs/robot.md for its sources)."""
 
@@ -57,6 +60,8 @@ class Pose:
     @property
     def is_flange_pose(self) -> bool:
         return self.T_base_flange is not None
+
+    half_turn_ambiguous: bool = False  # points in the pattern order or its exact reverse (contract §7)
 
 
 @dataclass(frozen=True)
@@ -309,7 +314,15 @@ def parse_robot(obj: Any, where: str = "robot") -> HybridRobot:
     if len(points) < 3:
         raise InputError(f"{wpat}: at least 3 points are needed")
     tool = as_array(obj.get("tool_point", [0, 0, 0]), (3,), f"{where}.tool_point")
-    return HybridRobot(serial, triglide, points, rows, cols, tool, charuco=charuco)
+    face = pat.get("printed_face", "-z")
+    if face not in PRINTED_FACES:
+        raise InputError(f"{wpat}.printed_face: expected '-z' or '+z', got {face!r}")
+    if charuco is not None and face == "+z":
+        raise InputError(
+            f"{wpat}.printed_face: a ChArUco board seen from its back shows mirrored markers, which cannot "
+            "be decoded: print it facing the camera (printed_face '-z')"
+        )
+    return HybridRobot(serial, triglide, points, rows, cols, tool, charuco=charuco, printed_face=face)
 
 
 PATTERN_TYPES = ("chessboard", "charuco")
@@ -384,6 +397,15 @@ def parse_pose(p: Any, robot: HybridRobot, w: str = "pose", *, check_reach: bool
     ordered = p.get("ordered", True)
     if not isinstance(ordered, bool):
         raise InputError(f"{w}.ordered: expected true or false")
+    ambiguous = p.get("half_turn_ambiguous", False)
+    if not isinstance(ambiguous, bool):
+        raise InputError(f"{w}.half_turn_ambiguous: expected true or false")
+    if ambiguous and not ("points_camera" in p and ordered):
+        raise InputError(
+            f"{w}.half_turn_ambiguous: applies to ordered 'points_camera' only (their order or its exact reverse)"
+        )
+    if ambiguous and p.get("ids") is not None:
+        raise InputError(f"{w}.half_turn_ambiguous: points with ids are identified corners, never in doubt")
     pts = T = cov = ids = None
     if p.get("ids") is not None and "points_camera" not in p:
         raise InputError(f"{w}.ids: only a pose with 'points_camera' can carry ids")
@@ -416,7 +438,7 @@ def parse_pose(p: Any, robot: HybridRobot, w: str = "pose", *, check_reach: bool
             robot.parallel.platform_position(qp)
         except InputError as exc:
             raise type(exc)(f"{w}: {exc}") from None
-    return Pose(qs, qp, pts, T, ordered, cov, ids, T_base_flange=T_bf)
+    return Pose(qs, qp, pts, T, ordered, cov, ids, T_base_flange=T_bf, half_turn_ambiguous=ambiguous)
 
 
 def check_pose_kinds(poses: list[Pose] | tuple[Pose, ...], where: str = "poses") -> None:

@@ -59,6 +59,7 @@ class PoseIn(Strict):
     ordered: Annotated[bool, Field(strict=True)] = True
     images: Images | None = None
     ids: Annotated[list[PointId], Field(min_length=3, max_length=MAX_POINTS)] | None = None  # contract §7
+    half_turn_ambiguous: Annotated[bool, Field(strict=True)] = False  # contract §7: maybe in reverse order
 
     @model_validator(mode="after")
     def _joints_or_flange_pose(self) -> PoseIn:
@@ -343,6 +344,7 @@ class PoseOut(Out):
     ordered: bool | None = None
     images: dict[str, str] | None = None
     ids: list[int] | None = None  # contract §7: the pattern point of each row of points_camera
+    half_turn_ambiguous: bool | None = None
 
 
 class CaptureMeasurementOut(Out):
@@ -350,6 +352,7 @@ class CaptureMeasurementOut(Out):
     pixel_sigma: float
     epipolar_rms_px: float
     reprojection_rms_px: float | None
+    half_turn: str | None = None  # "colours", "prediction" (the kinematics decided) or "ambiguous"
 
 
 class CapturedPoseOut(PoseOut):

@@ -42,6 +42,7 @@ POSE_FIELDS = (
     "ordered",
     "images",
     "ids",  # contract §7: the pattern point of each row of points_camera (a partly seen ChArUco board)
+    "half_turn_ambiguous",
 )
 # What a pose listing without ``full`` carries: where the robot was (joints or flange pose), ``ordered``, ``images``.
 LIST_FIELDS = ("q_serial", "q_parallel", "T_base_flange", "ordered", "images")
@@ -194,7 +195,8 @@ class SessionService:
                         index=0 if last is None else last + 1,
                         source=source,
                         ordered=bool(pose.get("ordered", True)),
-                        **{k: pose.get(k) for k in POSE_FIELDS if k != "ordered"},
+                        **{k: pose.get(k) for k in POSE_FIELDS if k not in ("ordered", "half_turn_ambiguous")},
+                        half_turn_ambiguous=True if pose.get("half_turn_ambiguous") else None,
                     )
                     s.add(row)
                     s.flush()

@@ -14,15 +14,16 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.special import gammaincinv
 
 from .. import se3
-from ..errors import ConvergenceError, IdentifiabilityError, InputError
+from ..errors import ConvergenceError, HybridCalError, IdentifiabilityError, InputError
 from ..formats import RESULT_FORMAT, MeasurementSet
 from ..se3 import Array
+from .halfturn import ambiguous_poses, resolve_half_turns
 from .initial import robot_world_hand_eye
 from .metrics import pose_errors, summarise
 from .paper import error_twists, fit_paper
@@ -64,6 +65,7 @@ class IdentificationResult:
     n_poses: int = 0
     n_points: int = 0
     history: list[dict] = field(default_factory=list)  # the LM's accepted steps: iteration, cost, damping
+    poses_reversed: list[int] = field(default_factory=list)  # ambiguous poses taken in reverse order (§7)
 
     @property
     def xi_a(self) -> Array:
@@ -98,6 +100,7 @@ class IdentificationResult:
             },
             "noise": self.noise,
             "outlier_poses": self.outlier_poses,
+            "poses_reversed": self.poses_reversed,
             "initialisation": self.initialisation,
             "poses": self.n_poses,
             "points": self.n_points,
@@ -238,7 +241,66 @@ def calibrate(
     ``robot_noise`` (points-ml): estimate the robot's own pose error as a noise term
     (:mod:`.robot_noise`) — ``auto`` for flange poses (contract §8), ``on`` for joint poses too,
     ``off`` never.
+    Poses flagged ``half_turn_ambiguous`` (contract §7) are resolved from the others and the
+    kinematics (:mod:`.halfturn`); the result's ``poses_reversed`` lists those taken in reverse.
+    A solution that explains nothing but would with the corners mirrored is refused as a board
+    printed on the other face (``pattern.printed_face``).
     """
+    _check_options(ms, method=method, init=init, robust=robust, robot_noise=robot_noise)
+    options = {"method": method, "init": init, "robust": robust, "robot_noise": robot_noise}
+    try:
+        return _calibrate_resolving(ms, on_iteration=on_iteration, **options)
+    except ConvergenceError:
+        if not _mirrored_face_explains(ms, **options):
+            raise
+        raise InputError(
+            "the corners are mirrored relative to the pattern (they fit the kinematics only with every "
+            "pose's rows or columns reversed): they were measured with the wrong printed face; measure "
+            "again with the face the board is printed on (hybridcal measure/remeasure --printed-face -z|+z; "
+            f"this file's pattern.printed_face is '{ms.robot.printed_face}')"
+        ) from None
+
+
+def _calibrate_resolving(ms: MeasurementSet, *, on_iteration=None, **options) -> IdentificationResult:
+    """:func:`_calibrate_ordered`, after resolving the ambiguous half turns (if any)."""
+    if not ambiguous_poses(ms):
+        return _calibrate_ordered(ms, on_iteration=on_iteration, **options)
+    result, resolved, flipped = resolve_half_turns(ms, lambda m: _calibrate_ordered(m, **options))
+    if on_iteration is not None:  # stream the final solve's steps (the trial solves stay quiet)
+        result = _calibrate_ordered(resolved, on_iteration=on_iteration, **options)
+    result.poses_reversed = flipped
+    return result
+
+
+def _mirrored_face_explains(ms: MeasurementSet, **options) -> bool:
+    """Whether the data fit with every pose's corners mirrored (columns or rows reversed): the
+    signature of a board measured with the wrong ``printed_face``."""
+    rows, cols = ms.robot.pattern_rows, ms.robot.pattern_cols
+    if (
+        rows is None
+        or cols is None
+        or any(p.points_camera is None or not p.ordered or p.ids is not None for p in ms.poses)
+    ):
+        return False
+    grid = np.arange(rows * cols).reshape(rows, cols)
+    for perm in (grid[:, ::-1].ravel(), grid[::-1, :].ravel()):
+        poses = tuple(
+            replace(
+                p,
+                points_camera=p.points_camera[perm],
+                points_covariance=None if p.points_covariance is None else p.points_covariance[perm],
+            )
+            for p in ms.poses
+        )
+        try:
+            _calibrate_resolving(replace(ms, poses=poses), **options)
+        except HybridCalError:
+            continue
+        return True
+    return False
+
+
+def _check_options(ms: MeasurementSet, *, method: str, init: str, robust: str | None, robot_noise: str) -> None:
     if method not in METHODS:
         raise InputError(f"unknown method {method!r}: choose one of {', '.join(METHODS)}")
     if init not in INITS:
@@ -252,6 +314,17 @@ def calibrate(
     if init == "nominal" and ms.nominal is None:
         raise InputError("init 'nominal' needs a nominal T_a, T_b in the measurement file")
 
+
+def _calibrate_ordered(
+    ms: MeasurementSet,
+    *,
+    method: str = "points-ml",
+    init: str = "best",
+    robust: str | None = None,
+    robot_noise: str = "auto",
+    on_iteration: Callable[[dict], None] | None = None,
+) -> IdentificationResult:
+    """:func:`calibrate` of a set without ambiguous half turns (options already checked)."""
     t0 = time.perf_counter()
     prob = build_problem(ms)
     check_motion(prob.G)

@@ -424,8 +424,10 @@ class CharucoTracker:
             raise MeasurementError(f"{side} image: {bad.reason}", bad.status)
         return match_detections(dl, dr)
 
-    def process(self, frame):
-        """The platform pose in one frame (a :class:`~.tracking.TrackedPose`), or why there is none."""
+    def process(self, frame, predicted=None):
+        """The platform pose in one frame (a :class:`~.tracking.TrackedPose`), or why there is none.
+
+        ``predicted`` is the chessboard tracker's half-turn hint; ids leave nothing to resolve."""
         from .detect import board_roi
         from .tracking import TrackedPose
 
@@ -472,4 +474,6 @@ def tracker_for(camera: StereoCamera, robot, **options):
         return CharucoTracker(camera, robot.charuco, **options)
     from .tracking import Tracker
 
-    return Tracker(camera, robot.pattern, robot.pattern_rows, robot.pattern_cols, **options)
+    return Tracker(
+        camera, robot.pattern, robot.pattern_rows, robot.pattern_cols, printed_face=robot.printed_face, **options
+    )
