@@ -12,10 +12,14 @@ the grid starting at any corner; we fix it in two steps that never guess:
    square is the brighter one, the whole order is reversed. If the two differ by less than a
    quarter of the board's contrast, the frame is reported ``ambiguous``, not ordered by chance.
 
-Detectors: ``classic`` = ``cv2.findChessboardCorners`` + ``cv2.cornerSubPix`` (fast);
-``sb`` = ``cv2.findChessboardCornersSB`` (~30–90× slower; on our rendered boards *less* accurate than
-classic + cornerSubPix, ≈ 0.1 px against ≈ 0.04 px RMS — see docs/vision.md). For
-tracking, ``roi`` restricts the search to a window around the last known board.
+Detectors: ``classic`` = ``cv2.findChessboardCorners``, ``cv2.cornerSubPix``, then (``refine="model"``,
+the default) :func:`subpixel.refine_corners`: a blurred-saddle model fitted to the pixels around
+every corner, which estimates each corner's blur, contrast and illumination itself instead of
+relying on the image looking like ours (``refine="cornersubpix"`` stops after cornerSubPix); a
+corner whose patch is not a saddle makes the frame ``inconsistent``. ``sb`` =
+``cv2.findChessboardCornersSB`` with ``CALIB_CB_ACCURACY`` (~30–110× slower). Accuracy against both
+on independent renders and real photographs: benchmarks/results/corners.md. For tracking,
+``roi`` restricts the search to a window around the last known board.
 """
 
 from __future__ import annotations
@@ -28,9 +32,11 @@ import numpy as np
 
 from ..errors import InputError
 from ..se3 import Array
+from .subpixel import grid_angles, grid_spacing, refine_corners
 
 STATUSES = ("ok", "not_found", "partial", "blurred", "ambiguous", "inconsistent")
 DETECTORS = ("classic", "sb")
+REFINERS = ("model", "cornersubpix")  # the classic detector's sub-pixel step (see subpixel.py)
 BORDER_MARGIN_PX = 3.0  # corners closer to the image border are not trusted (board cut off)
 MIN_SHARPNESS = 0.12  # median edge-profile steepness at the corners below which a frame is "blurred"
 
@@ -134,13 +140,18 @@ def detect_board(
     roi: tuple[int, int, int, int] | None = None,
     min_sharpness: float = MIN_SHARPNESS,
     thorough: bool = True,
+    refine: str = "model",
 ) -> BoardDetection:
     """Find the ``rows`` × ``cols`` inner corners in ``image``; ``roi = (x, y, w, h)`` limits the search.
 
     ``thorough=False`` (tracking) skips the slow adaptive-threshold retry of the classic detector.
+    ``refine``: the classic detector's sub-pixel step, ``"model"`` (cornerSubPix, then the
+    blurred-saddle fit of :mod:`subpixel`) or ``"cornersubpix"`` (cornerSubPix only).
     """
     if detector not in DETECTORS:
         raise InputError(f"unknown detector {detector!r}: choose one of {', '.join(DETECTORS)}")
+    if refine not in REFINERS:
+        raise InputError(f"unknown corner refinement {refine!r}: choose one of {', '.join(REFINERS)}")
     gray = as_gray(image)
     h, w = gray.shape
     x0 = y0 = 0
@@ -181,12 +192,25 @@ def detect_board(
     # The window must fit the smallest squares (a tilted board's far side), not the typical ones:
     # a window reaching the next corner makes cornerSubPix converge on the wrong saddle.
     spacing = float(np.percentile(steps, 5))
+    not_saddle = ""
     if detector == "classic":
         # Half the square is the widest window that never straddles the next corner.
         win = int(np.clip(0.4 * spacing, 2, 11))
         crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 1e-3)
         corners = cv2.cornerSubPix(view, corners.astype(np.float32).reshape(-1, 1, 2), (win, win), (-1, -1), crit)
         corners = corners.reshape(-1, 2).astype(np.float64)
+        if refine == "model":
+            # cornerSubPix brings every corner within a few tenths of a pixel: the model's start.
+            fit = refine_corners(
+                view, corners, spacing=grid_spacing(corners, rows, cols), angles=grid_angles(corners, rows, cols)
+            )
+            if not fit.all_ok:  # reported after the border and blur checks, which name the cause better
+                k = int(np.flatnonzero(~fit.ok)[0])
+                not_saddle = (
+                    f"{int((~fit.ok).sum())} corners do not look like a chessboard saddle (first: detector "
+                    f"corner {k}): a reflection, a smudge or a partly hidden board"
+                )
+            corners = np.where(fit.ok[:, None], fit.corners, corners)
     corners += (x0, y0)
     inside = (
         (corners[:, 0] >= BORDER_MARGIN_PX)
@@ -199,6 +223,8 @@ def detect_board(
     sharp = corner_sharpness(gray, corners, spacing)
     if sharp < min_sharpness:
         return BoardDetection("blurred", sharpness=sharp, reason=f"the image is too blurred (sharpness {sharp:.2f})")
+    if not_saddle:
+        return BoardDetection("inconsistent", sharpness=sharp, reason=not_saddle)
     ordered, why = order_corners(gray, corners, rows, cols)
     if ordered is None:
         return BoardDetection("ambiguous", sharpness=sharp, reason=why)

@@ -10,7 +10,8 @@ Sources share one small interface (:class:`FrameSource`): ``read()`` returns a
 
 :class:`Tracker` turns frames into :class:`TrackedPose` values. Per frame it tries, cheapest
 first: (1) refine the corners predicted from the last pose in place (``cornerSubPix`` around each
-prediction — the board moves little between frames), accepted only if every corner stayed close
+prediction — the board moves little between frames — then, with ``subpixel="model"``, the
+blurred-saddle fit of :mod:`subpixel`), accepted only if every corner stayed close
 to its prediction and the two images still agree epipolarly; (2) detect in a window around the
 last board; (3) detect in the whole frame. A pose is ``valid`` only from a frame where the
 whole pipeline succeeded; consumers check :meth:`TrackedPose.age` against their own limit (the
@@ -31,8 +32,9 @@ import numpy as np
 from ..errors import HybridCalError, InputError
 from ..se3 import Array
 from .camera import StereoCamera
-from .detect import BoardDetection, board_roi, check_board, detect_board, verify_grid
+from .detect import REFINERS, BoardDetection, board_roi, check_board, detect_board, verify_grid
 from .measure import MeasurementError, measure_detections, read_image
+from .subpixel import grid_angles, grid_spacing, refine_corners
 
 
 class CameraError(HybridCalError):
@@ -183,8 +185,14 @@ class Tracker:
         detector: str = "classic",
         pixel_sigma: float | None = None,
         refine: bool = False,
+        subpixel: str = "model",
     ):
+        """``refine``: refine the pose on the pixels (measure); ``subpixel``: the corners' sub-pixel
+        step, ``"model"`` or ``"cornersubpix"`` (as ``detect_board``'s ``refine``)."""
+        if subpixel not in REFINERS:
+            raise InputError(f"unknown corner refinement {subpixel!r}: choose one of {', '.join(REFINERS)}")
         check_board(rows, cols)
+        self.subpixel = subpixel
         self.camera, self.pattern, self.rows, self.cols = camera, np.asarray(pattern, float), rows, cols
         self.detector, self.pixel_sigma, self.refine = detector, pixel_sigma, refine
         self._last: tuple[Array, Array, Array] | None = None  # pose, left px, right px
@@ -216,6 +224,16 @@ class Tracker:
             crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 1e-3)
             ref = cv2.cornerSubPix(gray, guess.astype(np.float32).reshape(-1, 1, 2), (win, win), (-1, -1), crit)
             ref = ref.reshape(-1, 2).astype(np.float64)
+            if self.subpixel == "model":
+                fit = refine_corners(
+                    gray,
+                    ref,
+                    spacing=grid_spacing(ref, self.rows, self.cols),
+                    angles=grid_angles(ref, self.rows, self.cols),
+                )
+                if not fit.all_ok:  # not a board any more where it was: detect instead
+                    return None
+                ref = fit.corners
             # A corner that moved by a third of a square from where it was expected may have
             # jumped to a neighbour, and cornerSubPix "refines" happily on a frame without a
             # board: detect instead.
@@ -235,7 +253,9 @@ class Tracker:
         return x0 >= margin and y0 >= margin and x1 <= w - 1 - margin and y1 <= h - 1 - margin
 
     def _detect(self, img: np.ndarray, roi) -> BoardDetection:
-        return detect_board(img, self.rows, self.cols, detector=self.detector, roi=roi, thorough=False)
+        return detect_board(
+            img, self.rows, self.cols, detector=self.detector, roi=roi, thorough=False, refine=self.subpixel
+        )
 
     def process(self, frame: StereoFrame) -> TrackedPose:
         """The platform pose in one frame (or why there is none)."""
