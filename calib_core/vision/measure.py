@@ -26,6 +26,12 @@ MAX_EPIPOLAR_PX = 2.0  # median Sampson distance above which left and right do n
 MAX_REPROJECTION_SIGMAS = 6.0  # the fitted board must reproject within this many σ (RMS, both images)
 
 
+MIN_PIXEL_SIGMA = 0.005
+"""Floor (px) of the corner noise σ estimated from a pair's epipolar residuals: the saddle fit
+(subpixel.py) reaches ≈ 0.005 px per coordinate on clean renders (it was 0.02 px with cornerSubPix
+alone), and a pair whose residuals happen to be tiny must not claim more."""
+
+
 class MeasurementError(InputError):
     """A pair that yields no trustworthy measurement (no board, cut off, blurred, orders disagree)."""
 
@@ -115,7 +121,7 @@ def measure_detections(
             f"typical {robust_sigma:.2f} px)",
             "mismatch",
         )
-    sigma = float(pixel_sigma) if pixel_sigma is not None else max(float(np.sqrt(np.mean(epi**2))), 0.02)
+    sigma = float(pixel_sigma) if pixel_sigma is not None else max(float(np.sqrt(np.mean(epi**2))), MIN_PIXEL_SIGMA)
     tri = triangulate_ideal(camera, ul, ur, pixel_sigma=sigma, epipolar_px=epi)  # undistorted once, above
     # The epipolar constraint cannot tell one image given twice (zero disparity) or a swapped
     # pair from a real one: their rays meet at infinity or behind the cameras.

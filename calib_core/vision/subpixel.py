@@ -249,8 +249,11 @@ def _taper(X: Array, Y: Array, q: Array, radius: Array, inside: Array) -> Array:
 def _huber(res: Array, spatial: Array) -> Array:
     """Huber weights (N, P) for residuals, scaled per corner by the median absolute residual."""
     a = np.abs(res)
-    masked = np.where(spatial > 0.5, a, np.nan)
-    scale = 1.4826 * np.nanmedian(masked, axis=1) + 0.3  # + quantisation's floor, grey levels
+    valid = spatial > 0.5
+    # The median of each row's valid pixels (np.nanmedian loops over the rows in Python).
+    srt = np.sort(np.where(valid, a, np.inf), axis=1)
+    mid = np.maximum(valid.sum(axis=1) - 1, 0) // 2
+    scale = 1.4826 * np.take_along_axis(srt, mid[:, None], axis=1)[:, 0] + 0.3  # + quantisation's floor
     z = a / (HUBER_K * scale[:, None])
     return np.where(z <= 1.0, 1.0, 1.0 / np.maximum(z, 1e-12))
 

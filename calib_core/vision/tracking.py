@@ -11,7 +11,7 @@ Sources share one small interface (:class:`FrameSource`): ``read()`` returns a
 :class:`Tracker` turns frames into :class:`TrackedPose` values. Per frame it tries, cheapest
 first: (1) refine the corners predicted from the last pose in place (``cornerSubPix`` around each
 prediction — the board moves little between frames — then, with ``subpixel="model"``, the
-blurred-saddle fit of :mod:`subpixel`), accepted only if every corner stayed close
+blurred-saddle fit of :mod:`subpixel` in a smaller window), accepted only if every corner stayed close
 to its prediction and the two images still agree epipolarly; (2) detect in a window around the
 last board; (3) detect in the whole frame. A pose is ``valid`` only from a frame where the
 whole pipeline succeeded; consumers check :meth:`TrackedPose.age` against their own limit (the
@@ -35,6 +35,9 @@ from .camera import StereoCamera
 from .detect import REFINERS, BoardDetection, board_roi, check_board, detect_board, verify_grid
 from .measure import MeasurementError, measure_detections, read_image
 from .subpixel import grid_angles, grid_spacing, refine_corners
+
+TRACK_MAX_RADIUS = 6.0  # px: the saddle fit's window on the predicted path (cost ∝ its area)
+TRACK_MAX_ITER = 4  # the prediction was refined by cornerSubPix already: the fit starts close
 
 
 class CameraError(HybridCalError):
@@ -185,10 +188,12 @@ class Tracker:
         detector: str = "classic",
         pixel_sigma: float | None = None,
         refine: bool = False,
-        subpixel: str = "model",
+        subpixel: str = "cornersubpix",
     ):
         """``refine``: refine the pose on the pixels (measure); ``subpixel``: the corners' sub-pixel
-        step, ``"model"`` or ``"cornersubpix"`` (as ``detect_board``'s ``refine``)."""
+        step, ``"cornersubpix"`` (default: the predicted path at ~4 ms a frame) or ``"model"`` (the
+        blurred-saddle fit, ~3× more accurate corners but ~10× the cost of a frame, below 60 fps on
+        one core: benchmarks/results/corners.md)."""
         if subpixel not in REFINERS:
             raise InputError(f"unknown corner refinement {subpixel!r}: choose one of {', '.join(REFINERS)}")
         check_board(rows, cols)
@@ -230,6 +235,8 @@ class Tracker:
                     ref,
                     spacing=grid_spacing(ref, self.rows, self.cols),
                     angles=grid_angles(ref, self.rows, self.cols),
+                    max_radius=TRACK_MAX_RADIUS,
+                    max_iter=TRACK_MAX_ITER,
                 )
                 if not fit.all_ok:  # not a board any more where it was: detect instead
                     return None
