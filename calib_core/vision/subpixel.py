@@ -38,9 +38,11 @@ from scipy.special import erf
 
 from ..se3 import Array
 
-MAX_RADIUS = 12.0
-"""Largest window radius, px: beyond ~12 px the edges add little (the information grows with the
-edge length, the cost with its square) and lens distortion bends them."""
+MAX_RADIUS = 20.0
+"""Largest window radius, px (the cost grows with its square). On renders 12 px is within ~10 % of
+the bound, but on real photographs (print, optics) the longer edges matter: on 4 kuka_2 views the
+median per-view reprojection RMS after calibration was 0.074 px with 12 px, 0.060 px with 20 px
+(SB: 0.064 px). Boards with squares under ~24 px are limited by their spacing anyway."""
 MIN_RADIUS = 3.0
 MIN_R2 = 0.9  # fraction of the patch's variance the saddle must explain (a/σ ≳ 3.5)
 MIN_SNR = 3.0  # half-contrast |a| over the residual RMS
@@ -94,10 +96,10 @@ def grid_angles(corners: Array, rows: int, cols: int) -> Array:
     return out.reshape(-1, 2)
 
 
-def window_radius(spacing: Array | float, *, max_radius: float = MAX_RADIUS) -> Array:
+def window_radius(spacing: Array | float, *, max_radius: float | None = None) -> Array:
     """The fit's window radius for corners whose nearest neighbour is ``spacing`` px away: the
     neighbour's blurred zone (≈ 3 px for a blur of 1 px) stays outside."""
-    return np.clip(np.asarray(spacing, float) - 3.5, MIN_RADIUS, max_radius)
+    return np.clip(np.asarray(spacing, float) - 3.5, MIN_RADIUS, MAX_RADIUS if max_radius is None else max_radius)
 
 
 def _circle_angles(gray: np.ndarray, corners: Array, radius: Array) -> Array:
@@ -111,7 +113,7 @@ def _circle_angles(gray: np.ndarray, corners: Array, radius: Array) -> Array:
     my = (corners[:, 1:2] + rho * np.sin(phi)).astype(np.float32)
     v = cv2.remap(gray, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
     h2 = (v * np.exp(-2j * phi)).sum(axis=1)
-    bisector = 0.5 * np.angle(h2)
+    bisector = -0.5 * np.angle(h2)  # Σ cos(2(φ − φ0)) e^{−2iφ} ∝ e^{−2iφ0}
     return np.stack([bisector + np.pi / 4, bisector - np.pi / 4], axis=1)
 
 
@@ -121,7 +123,7 @@ def refine_corners(
     *,
     spacing: Array | float,
     angles: Array | None = None,
-    max_radius: float = MAX_RADIUS,
+    max_radius: float | None = None,
     max_iter: int = 12,
     tol_px: float = 1e-4,
 ) -> SubpixelCorners:
@@ -135,6 +137,7 @@ def refine_corners(
     gray = np.ascontiguousarray(image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY))
     c0 = np.asarray(corners, float).reshape(-1, 2)
     n = len(c0)
+    max_radius = MAX_RADIUS if max_radius is None else max_radius
     radius = np.broadcast_to(window_radius(spacing, max_radius=max_radius), (n,)).astype(float)
     if n == 0:
         e = np.zeros(0)
