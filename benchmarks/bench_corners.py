@@ -299,8 +299,11 @@ def nearest_errors(found: np.ndarray, truth: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------ CRB
-def crb_rms(truth_px: np.ndarray, T: np.ndarray, dist: np.ndarray, cond: dict, *, capped: bool) -> np.ndarray:
-    """Per corner (N,), √trace of the Cramér–Rao bound (px²) of its position (see the module docstring)."""
+def crb_rms(
+    truth_px: np.ndarray, T: np.ndarray, dist: np.ndarray, cond: dict, *, capped: bool, shot: bool = True
+) -> np.ndarray:
+    """Per corner (N,), √trace of the Cramér–Rao bound (px²) of its position (see the module docstring);
+    ``shot``: the image has shot noise (the project's renderer has none)."""
     lo, hi = CONTRAST[cond["contrast"]]
     grid = pattern_grid(ROWS, COLS, SQUARE_MM)
     eps = 0.25 * SQUARE_MM
@@ -322,7 +325,7 @@ def crb_rms(truth_px: np.ndarray, T: np.ndarray, dist: np.ndarray, cond: dict, *
         # The saddle's sign: white where the two parities differ; +a for E1 E2 > 0 is the white side.
         q = np.array([[c[0], c[1], ang[0], ang[1], math.log(s), f * (lo + hi) / 2, f * (hi - lo) / 2, 0.0, 0.0]])
         model, J = _model(q, X, Y, X - ci[0], Y - ci[1], jacobian=True)
-        var = cond["noise"] ** 2 + SHOT_GAIN * np.maximum(model[0], 0) + 1.0 / 12.0
+        var = cond["noise"] ** 2 + (SHOT_GAIN * np.maximum(model[0], 0) if shot else 0.0 * model[0]) + 1.0 / 12.0
         Jn = J[0, :7, :].T  # cx, cy, θ1, θ2, log s, m, a (no illumination gradient)
         fim = (Jn / var[:, None]).T @ Jn
         cov = np.linalg.inv(fim)[:2, :2]  # = the inverse of the Schur complement
@@ -389,8 +392,9 @@ def accuracy_part(n_poses: int, conditions: list, *, renderer: str) -> list[dict
             if all(c is not None for c, _ in res.values()):
                 for d, (c, _) in res.items():
                     errs[d].append(nearest_errors(c, truth))
-            crb_cell.append(crb_rms(truth, T, dist, cond, capped=False))
-            crb_win.append(crb_rms(truth, T, dist, cond, capped=True))
+            shot = renderer == "ours"
+            crb_cell.append(crb_rms(truth, T, dist, cond, capped=False, shot=shot))
+            crb_win.append(crb_rms(truth, T, dist, cond, capped=True, shot=shot))
         rec = {"condition": name, "settings": cond, "images": len(poses), "common_images": len(errs["ours"])}
         for d in DETECTORS:
             e = np.concatenate(errs[d]) if errs[d] else np.zeros(0)
@@ -704,6 +708,7 @@ def main(argv: list[str] | None = None) -> int:
     poses = 2 if args.quick else POSES
     conds = CONDITIONS[:1] + CONDITIONS[6:8] + CONDITIONS[9:10] if args.quick else CONDITIONS
     res: dict = {"machine": machine_info(), "when": utc_stamp(), "quick": args.quick, "poses": poses}
+    res["machine"]["pinned_by"] = os.environ.get(PIN_ENV, "not pinned (--no-pin)")  # pinning's own reads its PIN_ENV
     res["code"] = source_info("calib_core", root=ROOT)
     res["independent"] = accuracy_part(poses, conds, renderer="ours") if "1" in args.parts else []
     res["project"] = accuracy_part(poses, conds, renderer="project") if "2" in args.parts else []
