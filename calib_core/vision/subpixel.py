@@ -18,8 +18,8 @@ the misfit does not move ``c``.
 Fit: Levenberg–Marquardt on all corners of an image at once (arrays (N, 9, P), no Python loop over
 corners), with a window of radius ``r`` ≈ the distance to the nearest neighbouring corner less
 the blur's reach (capped at ``max_radius``), tapered at its rim, and Huber weights on the
-residuals (a robust scale per corner) against dust, glare and print defects. Nothing is tuned to
-a renderer: the blur, contrast, offset and gradient are estimated per corner.
+residuals (beyond 3× the window's RMS residual) against dust, glare and print defects. Nothing is
+tuned to a renderer: the blur, contrast, offset and gradient are estimated per corner.
 
 A corner is rejected (``ok`` False) when the patch is not a saddle: too little contrast against
 the residual noise, a poor fit (the model explains less than ``MIN_R2`` of the patch's
@@ -47,7 +47,7 @@ MIN_RADIUS = 3.0
 MIN_R2 = 0.9  # fraction of the patch's variance the saddle must explain (a/σ ≳ 3.5)
 MIN_SNR = 3.0  # half-contrast |a| over the residual RMS
 MIN_ANGLE = math.radians(20.0)  # smallest angle between the two edge lines
-HUBER_K = 2.5  # residuals beyond this many robust sigmas are down-weighted
+HUBER_K = 3.0  # residuals beyond this many RMS residuals are down-weighted
 _SQRT2 = math.sqrt(2.0)
 _SQRT2_PI = math.sqrt(2.0 / math.pi)
 _TAPER_PX = 1.5  # width of the window's soft rim
@@ -250,13 +250,14 @@ def _taper(X: Array, Y: Array, q: Array, radius: Array, inside: Array) -> Array:
 
 
 def _huber(res: Array, spatial: Array) -> Array:
-    """Huber weights (N, P) for residuals, scaled per corner by the median absolute residual."""
+    """Huber weights (N, P) for residuals, scaled per corner by the window's RMS residual."""
     a = np.abs(res)
-    valid = spatial > 0.5
-    # The median of each row's valid pixels (np.nanmedian loops over the rows in Python).
-    srt = np.sort(np.where(valid, a, np.inf), axis=1)
-    mid = np.maximum(valid.sum(axis=1) - 1, 0) // 2
-    scale = 1.4826 * np.take_along_axis(srt, mid[:, None], axis=1)[:, 0] + 0.3  # + quantisation's floor
+    # The scale is the window's RMS residual, not its median absolute residual: most of a window is
+    # flat square (residuals ≈ the noise) while a real image's edges carry the model's own misfit
+    # (print, optics); a median would call every edge pixel an outlier and throw away the
+    # information (on kuka_2's close-ups that doubled the corners' scatter). What stands out of
+    # the RMS is a true outlier: glare, dust, a hand.
+    scale = np.sqrt((spatial * res * res).sum(axis=1) / spatial.sum(axis=1)) + 0.3  # + quantisation's floor
     z = a / (HUBER_K * scale[:, None])
     return np.where(z <= 1.0, 1.0, 1.0 / np.maximum(z, 1e-12))
 
