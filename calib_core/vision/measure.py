@@ -26,10 +26,12 @@ MAX_EPIPOLAR_PX = 2.0  # median Sampson distance above which left and right do n
 MAX_REPROJECTION_SIGMAS = 6.0  # the fitted board must reproject within this many σ (RMS, both images)
 
 
-MIN_PIXEL_SIGMA = 0.005
-"""Floor (px) of the corner noise σ estimated from a pair's epipolar residuals: the saddle fit
-(subpixel.py) reaches ≈ 0.005 px per coordinate on clean renders (it was 0.02 px with cornerSubPix
-alone), and a pair whose residuals happen to be tiny must not claim more."""
+MIN_PIXEL_SIGMA = 0.004
+"""Floor (px) of the corner noise σ estimated from a pair's epipolar residuals. The saddle fit
+(subpixel.py) reaches ≈ 0.003 px per coordinate on the project's renders (cornerSubPix alone:
+≈ 0.02 px, the old floor); below ≈ 0.004 px the poses' errors, which share the image's residual
+structure across a board, exceed their covariance (tests/calib_core/vision/test_measure.py), and
+a pair whose residuals happen to be tiny must not claim more."""
 
 
 class MeasurementError(InputError):

@@ -102,7 +102,7 @@ def test_3d_error_is_what_the_pixel_noise_explains(stereo, measured):
     """
     cases = _ok(measured)
     sigma = float(np.sqrt(np.mean(_pixel_errors(cases) ** 2)))  # per coordinate
-    assert 0.001 < sigma < 0.2  # the saddle fit gives ≈ 0.005 px per coordinate on these renders
+    assert 0.001 < sigma < 0.2  # the saddle fit gives ≈ 0.003 px per coordinate on these renders
     err2 = np.concatenate([np.sum((c["refined"].points_camera - c["X"]) ** 2, axis=1) for c in cases])
     rng = np.random.default_rng(21)
     ref2 = []
@@ -116,7 +116,7 @@ def test_3d_error_is_what_the_pixel_noise_explains(stereo, measured):
 
 
 def test_pixel_sigma_is_estimated_from_the_pair(measured):
-    """The σ measure_pair estimates (epipolar RMS, floor 0.02 px) is within a factor 1.5 of the
+    """The σ measure_pair estimates (epipolar RMS, floor MIN_PIXEL_SIGMA = 0.004 px) is within a factor 1.5 of the
     detection noise actually present (per coordinate, against the truth), pose by pose."""
     for k, c in enumerate(_ok(measured)):
         m = c["refined"]
@@ -129,7 +129,7 @@ def test_point_covariance_is_plausible(measured):
 
     The covariance uses the estimated σ, which itself scatters by ~20 % per pair; the errors of
     a pair's corners are correlated: accept 1.5–6 (a covariance off by 2× in σ gives 0.75 or 12;
-    measured 2.5, the 0.02 px floor on σ making it slightly pessimistic).
+    measured 2.5 with cornerSubPix corners and a 0.02 px floor on σ).
     """
     d2 = []
     for c in _ok(measured):
@@ -158,7 +158,7 @@ def test_pose_covariance_is_plausible(measured):
     """Mean Mahalanobis² of the pose error (left perturbation, as documented) ≈ 6 (6 dof).
 
     12 poses: sampling std of the mean ≈ 1; detection errors are not quite independent and σ has
-    a 0.02 px floor: accept 2–15 (measured 3.4: the covariance is slightly pessimistic).
+    a 0.004 px floor: accept 2–15 (measured 3.4 with cornerSubPix corners and a 0.02 px floor).
     """
     d2 = []
     for c in _ok(measured):
