@@ -238,6 +238,34 @@ def _cmd_stereo_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_register(args: argparse.Namespace) -> int:
+    """Contract §9: register the anatomy, write ``hybrid-registration-result/1``."""
+    from .anatomy import load_mesh, register
+    from .anatomy.files import load_points, load_targets
+    from .formats import write_json_atomic
+
+    if (args.mesh is None) != (args.surface_points is None):
+        raise InputError("--mesh and --surface-points go together (the surface refinement needs both)")
+    X, names, _ = load_points(args.model_fiducials, minimum=3)
+    Y, _, cov = load_points(args.measured_fiducials, minimum=3, allow_covariances=True)
+    targets = load_targets(args.targets) if args.targets else None
+    mesh = surface = None
+    if args.mesh:
+        mesh = load_mesh(args.mesh)
+        surface, _, _ = load_points(args.surface_points, minimum=6)
+    reg = register(
+        X, Y, covariances=cov, fle_mm=args.fle_mm, targets=targets, mesh=mesh, surface_points=surface, names=names
+    )
+    result = reg.to_json()
+    if args.output:
+        write_json_atomic(args.output, result)
+    else:
+        sys.stdout.write(json.dumps(result, indent=2) + "\n")
+    for w in reg.warnings:
+        sys.stderr.write(f"hybridcal: warning: {w}\n")
+    return 0
+
+
 def build_parser(extend=None) -> argparse.ArgumentParser:
     """The parser; ``extend(subparsers)`` adds commands (the service adds ``serve`` and ``token``)."""
     from .identification import INITS, METHODS
@@ -307,6 +335,17 @@ def build_parser(extend=None) -> argparse.ArgumentParser:
     )
     p.add_argument("--stereo", help="stereo camera file for --images (default: the simulator's rig)")
     p.set_defaults(func=_cmd_simulate)
+    p = sub.add_parser("register", help="register the patient's anatomy: T_camera_model from fiducials (+ surface)")
+    p.add_argument(
+        "--model-fiducials", required=True, help='fiducials in the model (CT) frame: {"points": N×3, "names"}'
+    )
+    p.add_argument("--measured-fiducials", required=True, help="the same fiducials in the camera frame (+ covariances)")
+    p.add_argument("--mesh", help="bone surface, model frame: STL (binary or ASCII), PLY or OBJ, mm")
+    p.add_argument("--surface-points", help="points digitised on the bone, camera frame (with --mesh)")
+    p.add_argument("--targets", help="named targets, model frame, for the predicted TRE")
+    p.add_argument("--fle-mm", type=float, help="fiducial localisation error, 3-D RMS, mm (default: from the FRE)")
+    p.add_argument("-o", "--output", help="result file, hybrid-registration-result/1 (default: stdout)")
+    p.set_defaults(func=_cmd_register)
     if extend is not None:
         extend(sub)
     return parser
