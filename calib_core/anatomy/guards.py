@@ -147,7 +147,7 @@ def symmetry_warnings(X: ArrayLike, Y: ArrayLike, fle_mm: float) -> list[str]:
         return []
     perm, alt = worst_alt
     moved = [i for i, j in enumerate(perm) if i != j]
-    lam = principal_axes(X).spread
+    lam = np.maximum(principal_axes(X).spread, 0.0)
     degeneracy = float(min(lam[1] / lam[0], lam[2] / lam[1] if lam[1] > 0 else 0.0))
     swapped = ", ".join(f"{i}→{perm[i]}" for i in moved)
     return [

@@ -85,7 +85,7 @@ class SurfaceIndex:
     """Exact closest points on a triangle mesh (model frame), see the module docstring."""
 
     mesh: object  # trimesh.Trimesh
-    k: int = 8
+    k: int = 64
     triangles: Array = field(init=False)  # (F, 3, 3)
     normals: Array = field(init=False)  # (F, 3) unit face normals
     radius: float = field(init=False)  # ρ: largest centroid-to-vertex distance, mm

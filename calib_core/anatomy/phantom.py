@@ -3,7 +3,7 @@
 :func:`bone_mesh` is a distal-femur-like closed surface (model/CT frame, mm): a bent shaft of
 radius ~12 mm, 200 mm long along +z, ending in two unequal condyles at +z and a smaller offset
 bulge at −z, so that it has no symmetry a surface registration could slide along. It is a
-deformed UV sphere (``trimesh.creation.uv_sphere``), about ``4 · rings · segments`` triangles.
+deformed UV sphere (``trimesh.creation.uv_sphere``), subdivided to even triangles.
 
 :class:`Patient` places it in the camera frame (``T_camera_model``, ~800 mm in front of the
 camera, as the stereo rig sees the field), with fiducials (bone screws) on the distal end,
@@ -29,8 +29,11 @@ def _bone_radius(z: Array, phi: Array) -> Array:
     return 12.0 + condyles + head + 1.5 * np.sin(3 * phi + 2 * z)  # ridges: no axial symmetry
 
 
-def bone_mesh(rings: int = 100, segments: int = 125, length_mm: float = 200.0):
-    """The phantom bone (``trimesh.Trimesh``, model frame, mm); the defaults give ~50 000 triangles."""
+def bone_mesh(rings: int = 40, segments: int = 42, length_mm: float = 200.0, max_edge_mm: float | None = 2.1):
+    """The phantom bone (``trimesh.Trimesh``, model frame, mm); the defaults give ~50 000 triangles.
+
+    The deformed sphere is subdivided (``trimesh.remesh.subdivide_to_size``) until no edge is
+    longer than ``max_edge_mm`` (``None``: not at all), so the triangles are about even."""
     import trimesh
 
     sphere = trimesh.creation.uv_sphere(radius=1.0, count=[rings, segments])
@@ -39,7 +42,11 @@ def bone_mesh(rings: int = 100, segments: int = 125, length_mm: float = 200.0):
     blunt = np.clip(1 - np.abs(z) ** 4, 0.0, 1.0) ** 0.25  # flattened ends: (1 − |z|⁴)^¼
     r = _bone_radius(z, phi) * blunt
     V = np.column_stack([r * np.cos(phi) + 8.0 * z**2, r * np.sin(phi), 0.5 * length_mm * z])
-    return trimesh.Trimesh(vertices=V, faces=sphere.faces, process=True)
+    mesh = trimesh.Trimesh(vertices=V, faces=sphere.faces, process=True)
+    if max_edge_mm is not None:
+        V, F = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge=max_edge_mm)
+        mesh = trimesh.Trimesh(vertices=V, faces=F, process=True)
+    return mesh
 
 
 def default_T_camera_model() -> Array:

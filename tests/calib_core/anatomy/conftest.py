@@ -13,7 +13,7 @@ from calib_core.anatomy.phantom import Patient, bone_mesh
 
 @pytest.fixture(scope="session")
 def patient() -> Patient:
-    return Patient(mesh=bone_mesh(rings=40, segments=60), seed=0)
+    return Patient(mesh=bone_mesh(max_edge_mm=4.0), seed=0)
 
 
 @pytest.fixture(scope="session")
