@@ -335,6 +335,7 @@ def build_parser(extend=None) -> argparse.ArgumentParser:
     )
     p.add_argument("--stereo", help="stereo camera file for --images (default: the simulator's rig)")
     p.set_defaults(func=_cmd_simulate)
+
     p = sub.add_parser("register", help="register the patient's anatomy: T_camera_model from fiducials (+ surface)")
     p.add_argument(
         "--model-fiducials", required=True, help='fiducials in the model (CT) frame: {"points": N×3, "names"}'
