@@ -211,6 +211,11 @@ def register(
         index = mesh if isinstance(mesh, SurfaceIndex) else SurfaceIndex(mesh)
         surface = refine_surface(index, S, T_paired, trim=trim, spread_deg=spread_deg)
         T = surface.T
+        if surface.covariance is None:
+            warnings.append(
+                "the surface points do not determine the pose (the fit can slide along the surface): "
+                "digitise points on differently oriented faces of the bone; the predicted TRE is the fiducials'"
+            )
 
     # Predicted TRE at the targets.
     out_targets: dict[str, TargetTRE] = {}

@@ -73,6 +73,22 @@ class SurfaceFit:
         }
 
 
+DEGENERATE_BELOW = 1e-6
+"""Smallest over largest eigenvalue of the scale-free point-to-plane normal matrix below which the
+surface is taken not to determine the pose (a cylinder's axis, a sphere's rotations): no covariance."""
+
+
+def _conditioning(P: Array, n: Array) -> float:
+    """λ_min/λ_max of the point-to-plane normal matrix of points ``P`` (M, 3) with normals ``n``
+    (M, 3), made scale-free: twists about the points' centroid, rotations times their RMS radius
+    (so that mm and rad are commensurate). 1 for an ideal spread of normals, 0 when the fit can slide."""
+    c = P.mean(axis=0)
+    L = max(float(np.sqrt(np.mean(np.sum((P - c) ** 2, axis=1)))), 1e-9)
+    J = np.hstack([n, np.cross(P - c, n) / L])
+    w = np.linalg.eigvalsh(J.T @ J)
+    return float(max(w[0], 0.0) / w[-1]) if w[-1] > 0 else 0.0
+
+
 def _kept(d: Array, trim: float) -> Array:
     """Mask of the ``1 − trim`` fraction of smallest ``d`` (at least 6 points)."""
     n_keep = max(6, int(np.ceil((1.0 - trim) * len(d))))
@@ -201,7 +217,7 @@ def refine_surface(
     H = J[keep].T @ J[keep]
     T = se3.inverse(G)
     cov = None
-    if np.linalg.cond(H) < 1e12:
+    if _conditioning(P[keep], index.normals[f][keep]) > DEGENERATE_BELOW:
         Ad = se3.adjoint(T)
         cov = Ad @ (sigma**2 * np.linalg.inv(H)) @ Ad.T  # camera-frame perturbation ε = −Ad(T) δ
     return SurfaceFit(T=T, distances=d, inliers=keep, iterations=it0 + it1, covariance=cov, starts=len(starts))

@@ -79,3 +79,19 @@ def test_register_with_rough_landmarks_and_surface(patient, surface_index):
         err = np.linalg.norm(transform_points(reg.T_camera_model, p[None]) - transform_points(T0, p[None]))
         assert err < 1.0, name
         assert 0 < out["predicted_tre_mm"][name] < 1.0
+
+
+def test_a_surface_that_lets_the_fit_slide_is_warned_about():
+    import trimesh
+
+    from calib_core import se3
+
+    # Points on a cylinder's side only: it slides along and turns about its axis.
+    cyl = trimesh.creation.cylinder(radius=20.0, height=100.0, sections=128)
+    pts, _ = trimesh.sample.sample_surface(cyl, 2000, seed=1)
+    pts = pts[np.abs(pts[:, 2]) < 45.0][:150]
+    X = np.array([[20.0, 0, 0], [0, 20, 10], [-20, 0, 30], [0, -20, -20]])
+    T = se3.make_transform(se3.exp_so3([0.1, 0.2, 0.3]), [0.0, 0.0, 700.0])
+    reg = register(X, transform_points(T, X), fle_mm=0.25, mesh=cyl, surface_points=transform_points(T, pts))
+    assert reg.surface.covariance is None
+    assert any("do not determine the pose" in w for w in reg.warnings)
