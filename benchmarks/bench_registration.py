@@ -6,12 +6,14 @@ ICP, and the time of a 50 000-triangle surface registration.
    eq. 46 against the RMS TRE of 20 000 Monte Carlo registrations at a target among the fiducials
    and two far from them (mid-shaft ~75 mm, proximal end ~165 mm). Target: within 10 %.
 2. Anisotropic FLE (σ 0.1 mm across and 0.3 mm along the line of sight, the simulator's default
-   stereo noise): the weighted fit's first-order TRE against Monte Carlo, the unweighted fit's
-   (sandwich) prediction and Monte Carlo, and what eq. 46 would claim with the same 3-D FLE.
+   stereo noise; and the simulator's stereo rig's own covariance at 0.1 px): the weighted fit's
+   first-order TRE against Monte Carlo, the unweighted fit's (sandwich) prediction and Monte
+   Carlo, and what eq. 46 would claim with the same 3-D FLE.
 3. Surface refinement (trimmed point-to-plane ICP, 7 starts) against plain trimmed point-to-point
-   ICP (up to 200 iterations) from the same seeds: 200 points on the exposed distal bone (σ 0.25/√3 mm per axis), seeds
-   5 mm / 10° and 10 mm / 20° off; convergence (mid-shaft target within 1 mm) and RMS TRE; and the
-   surface fit's predicted TRE against Monte Carlo (seeded at the truth, noise only).
+   ICP (up to 200 iterations) from the same seeds: 200 points on the exposed distal bone
+   (σ 0.25/√3 mm per axis), seeds 5 mm / 10° and 10 mm / 20° off; convergence (mid-shaft target
+   within 1 mm) and RMS TRE; and the surface fit's predicted TRE against Monte Carlo (seeded at
+   the truth, noise only).
 4. Time: ``register`` with a 50 000-triangle mesh and 200 surface points (the k-d tree built
    inside), median of 9 runs. Target: < 1 s.
 
@@ -44,6 +46,7 @@ from calib_core.anatomy.tre import fitzpatrick_tre, rms_from_covariance, target_
 
 FLE = 0.25
 LATERAL, DEPTH = 0.1, 0.3
+PIXEL_SIGMA = 0.1
 SIGMA_SURFACE = 0.25 / np.sqrt(3)
 PLAIN_ICP_ITERATIONS = 200
 
@@ -75,9 +78,8 @@ def section_isotropic(p: Patient, tg, names, trials: int, rng) -> list[dict]:
     ]
 
 
-def section_anisotropic(p: Patient, tg, names, trials: int, rng) -> list[dict]:
+def section_anisotropic(p: Patient, C, tg, names, trials: int, rng) -> list[dict]:
     X, Y0, T0 = p.fiducials_model, p.fiducials_camera, p.T_camera_model
-    C = p.stereo_covariances(Y0, LATERAL, DEPTH / LATERAL)
     Y = p.noisy(Y0, C, rng, size=trials)
     mc_w = mc_tre(register_weighted(X, Y, np.broadcast_to(C, (trials, *C.shape))).T, T0, tg)
     mc_u = mc_tre(register_paired(X, Y), T0, tg)
@@ -164,6 +166,34 @@ def fmt(x: float, d: int = 3) -> str:
     return f"{x:.{d}f}"
 
 
+def aniso_table(rows: list[dict]) -> str:
+    return common.md_table(
+        [
+            "target",
+            "weighted: predicted (mm)",
+            "weighted: MC (mm)",
+            "ratio",
+            "unweighted: predicted (mm)",
+            "unweighted: MC (mm)",
+            "eq. 46 with the same 3-D FLE (mm)",
+            "weighted / unweighted (MC)",
+        ],
+        [
+            [
+                r["target"],
+                fmt(r["weighted_predicted_mm"]),
+                fmt(r["weighted_mc_mm"]),
+                fmt(r["weighted_predicted_mm"] / r["weighted_mc_mm"]),
+                fmt(r["unweighted_predicted_mm"]),
+                fmt(r["unweighted_mc_mm"]),
+                fmt(r["eq46_same_fle_mm"]),
+                fmt(r["weighted_mc_mm"] / r["unweighted_mc_mm"], 2),
+            ]
+            for r in rows
+        ],
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="smoke check: fewer trials, nothing written")
@@ -180,15 +210,19 @@ def main(argv: list[str] | None = None) -> int:
     index = SurfaceIndex(p.mesh)
 
     iso = section_isotropic(p, tg, names, mc_trials, rng)
-    aniso = section_anisotropic(p, tg, names, mc_trials, rng)
+    C_sim = p.stereo_covariances(p.fiducials_camera, LATERAL, DEPTH / LATERAL)
+    C_rig = p.camera_covariances(p.fiducials_camera, pixel_sigma=PIXEL_SIGMA)
+    aniso = section_anisotropic(p, C_sim, tg, names, mc_trials, rng)
+    rig = section_anisotropic(p, C_rig, tg, names, mc_trials, rng)
+    rig_sd = np.sqrt(np.linalg.eigvalsh(C_rig))
     surf, surf_pred = section_surface(p, index, tg, surface_trials, rng)
     timing = section_time(p, 3 if args.quick else 9, rng)
     elapsed = time.perf_counter() - t_start
     load_after = os.getloadavg()[0]
 
     ok_iso = all(abs(r["predicted_mm"] / r["mc_mm"] - 1) <= 0.10 for r in iso)
-    ok_aniso = all(abs(r["weighted_predicted_mm"] / r["weighted_mc_mm"] - 1) <= 0.10 for r in aniso)
-    ok_weighted = all(r["weighted_mc_mm"] <= r["unweighted_mc_mm"] for r in aniso)
+    ok_aniso = all(abs(r["weighted_predicted_mm"] / r["weighted_mc_mm"] - 1) <= 0.10 for r in aniso + rig)
+    ok_weighted = all(r["weighted_mc_mm"] <= r["unweighted_mc_mm"] for r in aniso + rig)
     plane = [r for r in surf if r["method"].startswith("point-to-plane")]
     point = [r for r in surf if r["method"] == "point-to-point"]
     ok_surface = all(
@@ -245,31 +279,14 @@ def main(argv: list[str] | None = None) -> int:
         f"## 2. Anisotropic FLE: σ {LATERAL} mm lateral, {DEPTH} mm along the line of sight "
         f"({mc_trials:,} Monte Carlo registrations)",
         "",
-        common.md_table(
-            [
-                "target",
-                "weighted: predicted (mm)",
-                "weighted: MC (mm)",
-                "ratio",
-                "unweighted: predicted (mm)",
-                "unweighted: MC (mm)",
-                "eq. 46 with the same 3-D FLE (mm)",
-                "weighted / unweighted (MC)",
-            ],
-            [
-                [
-                    r["target"],
-                    fmt(r["weighted_predicted_mm"]),
-                    fmt(r["weighted_mc_mm"]),
-                    fmt(r["weighted_predicted_mm"] / r["weighted_mc_mm"]),
-                    fmt(r["unweighted_predicted_mm"]),
-                    fmt(r["unweighted_mc_mm"]),
-                    fmt(r["eq46_same_fle_mm"]),
-                    fmt(r["weighted_mc_mm"] / r["unweighted_mc_mm"], 2),
-                ]
-                for r in aniso
-            ],
-        ),
+        aniso_table(aniso),
+        "",
+        f"With the simulator's stereo rig's own covariances (`Patient.camera_covariances`: σ_px² (JᵀJ)⁻¹, "
+        f"{PIXEL_SIGMA} px, the front end's formula) at the fiducials, ~790 mm away: σ "
+        f"{rig_sd[:, 0].mean():.3f} / {rig_sd[:, 1].mean():.3f} / {rig_sd[:, 2].mean():.3f} mm along the principal "
+        f"directions (depth {rig_sd[:, 2].mean() / rig_sd[:, 0].mean():.0f}× lateral):",
+        "",
+        aniso_table(rig),
         "",
         "The weighted fit is the maximum-likelihood one (Gauss–Newton on SE(3), whitened residuals); its predicted "
         "TRE is √tr(A H⁻¹ Aᵀ) with H the weighted normal matrix. The unweighted prediction is the sandwich "
@@ -357,6 +374,7 @@ def main(argv: list[str] | None = None) -> int:
         },
         "isotropic": iso,
         "anisotropic": aniso,
+        "anisotropic_stereo_rig": rig,
         "surface": surf,
         "surface_prediction": [{"target": n, **r} for n, r in zip(names, surf_pred, strict=True)],
         "time": timing,

@@ -102,6 +102,17 @@ class Patient:
         uu = u[..., :, None] * u[..., None, :]
         return lateral_mm**2 * (np.eye(3) + (depth_ratio**2 - 1) * uu)
 
+    def camera_covariances(self, points_camera: Array, camera=None, *, pixel_sigma: float = 0.1) -> Array:
+        """The stereo rig's own first-order covariances (N, 3, 3) of triangulated points (mm²):
+        ``σ_px² (JᵀJ)⁻¹`` with ``J`` the projection Jacobian into both images
+        (:func:`calib_core.vision.triangulate.projection_jacobian`); ``camera`` defaults to the
+        simulator's rig."""
+        from ..vision.camera import default_stereo_camera
+        from ..vision.triangulate import projection_jacobian
+
+        J = projection_jacobian(camera or default_stereo_camera(), np.asarray(points_camera, dtype=float))
+        return pixel_sigma**2 * np.linalg.inv(np.swapaxes(J, 1, 2) @ J)
+
     def noisy(self, points_camera: Array, covariances: Array, rng: np.random.Generator, size=()) -> Array:
         """Points (size..., N, 3) drawn from N(points, covariances)."""
         L = np.linalg.cholesky(covariances)

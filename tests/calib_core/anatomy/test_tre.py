@@ -128,3 +128,19 @@ def test_register_reports_the_prediction_it_uses(patient):
     assert out["predicted_tre_mm"]["far"] > out["predicted_tre_mm"]["near"]
     assert any("far outside the fiducials" in w and "target far" in w for w in reg.warnings)
     assert not any("target near" in w for w in reg.warnings)
+
+
+def test_with_the_stereo_rigs_own_covariances(patient):
+    # The front end's covariance formula (σ_px² (JᵀJ)⁻¹) at the fiducials: depth σ ~8× lateral.
+    X, Y0, T0 = patient.fiducials_model, patient.fiducials_camera, patient.T_camera_model
+    C = patient.camera_covariances(Y0, pixel_sigma=0.1)
+    sd = np.sqrt(np.linalg.eigvalsh(C))
+    assert np.all(sd[:, 2] > 5 * sd[:, 1])
+    rng = np.random.default_rng(13)
+    Y = patient.noisy(Y0, C, rng, size=M)
+    tg = targets_array(patient)
+    mc_w = _mc_tre(register_weighted(X, Y, np.broadcast_to(C, (M, *C.shape))).T, T0, tg)
+    mc_u = _mc_tre(register_paired(X, Y), T0, tg)
+    pred_w = rms_from_covariance(target_covariance(T0, register_weighted(X, Y0, C).covariance, tg))
+    np.testing.assert_allclose(pred_w, mc_w, rtol=0.05)
+    assert mc_w[-1] < 0.5 * mc_u[-1]
