@@ -15,8 +15,6 @@ refused; below :data:`NEARLY_COLLINEAR_BELOW` (15 %) it is a warning.
 
 from __future__ import annotations
 
-import itertools
-
 import numpy as np
 from numpy.typing import ArrayLike
 
@@ -90,35 +88,45 @@ def check_configuration(X: ArrayLike, where: str = "model fiducials") -> list[st
     return []
 
 
-def symmetric_relabellings(X: ArrayLike, tol_mm: float) -> list[tuple[int, ...]]:
+def symmetric_relabellings(X: ArrayLike, tol_mm: float, *, limit: int = 1000, budget: int = 200_000) -> list:
     """Permutations π ≠ id of the fiducials ``X`` (N, 3) that keep every pairwise distance within
     ``tol_mm`` (``|X_π(i) − X_π(j)| ≈ |X_i − X_j|``): the relabellings a rigid motion or a
-    reflection could realise. Depth-first search with pruning; up to :data:`SYMMETRY_MAX_N` points
-    (beyond that, ``[]``)."""
+    reflection could realise. Depth-first search with distance pruning, up to
+    :data:`SYMMETRY_MAX_N` points (beyond that, ``[]``), at most ``limit`` permutations and
+    ``budget`` search nodes (a tolerance as large as the set would admit all N! of them)."""
     X = np.asarray(X, dtype=float)
     n = len(X)
     if n > SYMMETRY_MAX_N:
         return []
     D = np.linalg.norm(X[:, None] - X[None], axis=2)
     found: list[tuple[int, ...]] = []
+    perm: list[int] = []
+    used = [False] * n
+    nodes = 0
 
-    def extend(perm: list[int], used: set[int]) -> None:
+    def extend() -> bool:  # False: stop searching
+        nonlocal nodes
         i = len(perm)
         if i == n:
             if perm != list(range(n)):
                 found.append(tuple(perm))
-            return
+            return len(found) < limit
         for j in range(n):
-            if j in used:
+            nodes += 1
+            if nodes > budget:
+                return False
+            if used[j] or any(abs(D[j, perm[k]] - D[i, k]) > tol_mm for k in range(i)):
                 continue
-            if all(abs(D[j, perm[k]] - D[i, k]) <= tol_mm for k in range(i)):
-                perm.append(j)
-                used.add(j)
-                extend(perm, used)
-                perm.pop()
-                used.discard(j)
+            perm.append(j)
+            used[j] = True
+            go_on = extend()
+            perm.pop()
+            used[j] = False
+            if not go_on:
+                return False
+        return True
 
-    extend([], set())
+    extend()
     return found
 
 
@@ -138,7 +146,7 @@ def symmetry_warnings(X: ArrayLike, Y: ArrayLike, fle_mm: float) -> list[str]:
     tol = max(3.0 * fle_mm, 1e-6)
     base = float(fre(umeyama(X, Y), X, Y))
     worst_alt = None
-    for perm in itertools.islice(symmetric_relabellings(X, tol), 1000):
+    for perm in symmetric_relabellings(X, tol):
         Xp = X[list(perm)]
         alt = float(fre(umeyama(Xp, Y), Xp, Y))
         if alt <= base + 3.0 * fle_mm / np.sqrt(n) and (worst_alt is None or alt < worst_alt[1]):

@@ -72,3 +72,10 @@ def test_hull_status():
 def test_few_fiducials_warn_that_the_fle_estimate_is_rough():
     reg = register(X[:4], transform_points(T, X[:4]) + 0.1)
     assert reg.fle_source == "fre" and any("only 4 fiducials" in w for w in reg.warnings)
+
+
+def test_relabelling_search_is_bounded():
+    # A tolerance as large as the set admits all 10! relabellings: the search stops at its limit.
+    pts = np.random.default_rng(2).normal(size=(10, 3)) * 30.0
+    assert len(guards.symmetric_relabellings(pts, 1e3, limit=50)) == 50
+    assert guards.symmetric_relabellings(np.zeros((11, 3)), 1.0) == []  # beyond SYMMETRY_MAX_N: not searched
