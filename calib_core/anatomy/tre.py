@@ -1,6 +1,6 @@
 """Registration error statistics: FLE from FRE, Fitzpatrick's predicted TRE, TRE covariance.
 
-Terms (Fitzpatrick, West & Maurer, IEEE TMI 17(5):694–702, 1998): the fiducial localisation
+Terms (Fitzpatrick, West & Maurer, IEEE TMI 17(5), 1998): the fiducial localisation
 error FLE is the error of one localised fiducial, here always its 3-D RMS, ``FLE² = E|e|²``
 (= 3σ² for isotropic noise of σ per axis); the fiducial registration error FRE is the RMS
 residual after the fit; the target registration error TRE(r) is the displacement of a point
@@ -21,7 +21,7 @@ with ``d_k² = |r|² − r_k²`` the squared *distance of the target from princi
 cross terms vanish about the centroid). Both ratios are squared distances from the axes — using
 the coordinates ``r_k`` along the axes, or unsquared ``d_k/f_k``, are the usual mistakes.
 
-Eq. (10) of the same paper: ``⟨FRE²⟩ ≈ (1 − 2/N) FLE²`` (3N measured coordinates, 6 fitted
+The same paper's expected FRE: ``⟨FRE²⟩ ≈ (1 − 2/N) FLE²`` (3N measured coordinates, 6 fitted
 parameters), so ``FLE ≈ FRE · √(N / (N − 2))``, unbiased in the square.
 
 With anisotropic, point-specific noise there is no closed form; the first-order TRE covariance at
@@ -43,14 +43,14 @@ from .paired import point_jacobian, transform_points
 
 def fle_from_fre(fre_mm: float, n: int) -> float:
     """FLE (3-D RMS, mm) estimated from the FRE of ``n`` ≥ 3 fiducials: ``FRE · √(N/(N−2))``
-    (Fitzpatrick et al. 1998, eq. 10, inverted; unbiased for FLE², first order)."""
+    (Fitzpatrick et al. 1998, ⟨FRE²⟩ ≈ (1 − 2/N) FLE² inverted; unbiased for FLE², first order)."""
     if n < 3:
         raise ValueError("at least 3 fiducials are needed to estimate the FLE")
     return float(fre_mm) * float(np.sqrt(n / (n - 2)))
 
 
 def expected_fre(fle_mm: float, n: int) -> float:
-    """RMS FRE expected for FLE ``fle_mm`` and ``n`` fiducials: ``FLE · √(1 − 2/N)`` (eq. 10)."""
+    """RMS FRE expected for FLE ``fle_mm`` and ``n`` fiducials: ``FLE · √(1 − 2/N)`` (Fitzpatrick et al. 1998)."""
     return float(fle_mm) * float(np.sqrt(1 - 2 / n))
 
 
