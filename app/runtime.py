@@ -264,7 +264,8 @@ class Runtime:
         while not self._stop.is_set():
             now = time.monotonic()
             q, p = self.hardware.robot.joints()
-            self._tracking.publish_joints(q, p)
+            cal = self.supervisor.calibration
+            self._tracking.publish_joints(q, p, None if cal is None else (cal.T_a, cal.T_b))
             self._tracking.alive = self.hardware.camera.alive
             self._step(now - last)
             last = now

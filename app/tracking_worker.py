@@ -76,6 +76,26 @@ def _write_joints(buf, values: np.ndarray) -> None:
     view[0] = seq + 2.0
 
 
+CALIBRATION_SLOTS = 1 + 16 + 16  # [in force?, T_a (4 × 4), T_b (4 × 4)] after the joints
+
+
+def _pack(q_serial, q_parallel, calibration: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:
+    """The shared vector's payload: joints, then the calibration in force (or a zero flag)."""
+    cal = np.zeros(CALIBRATION_SLOTS)
+    if calibration is not None:
+        cal[0] = 1.0
+        cal[1:17], cal[17:] = np.asarray(calibration[0], float).ravel(), np.asarray(calibration[1], float).ravel()
+    return np.concatenate([np.asarray(q_serial, float).ravel(), np.asarray(q_parallel, float).ravel(), cal])
+
+
+def _unpack(values: np.ndarray, n_serial: int) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray] | None]:
+    """Inverse of :func:`_pack`: ``(q_serial, q_parallel, (T_a, T_b) or None)``."""
+    q_serial, q_parallel = values[:n_serial], values[n_serial : n_serial + 3]
+    cal = values[n_serial + 3 :]
+    calibration = (cal[1:17].reshape(4, 4), cal[17:].reshape(4, 4)) if cal[0] == 1.0 else None
+    return q_serial, q_parallel, calibration
+
+
 def _read_joints(buf, tries: int = 100) -> np.ndarray | None:
     """Seqlock read: a copy of ``buf[1:]`` that no write overlapped, None if every try was torn.
 
@@ -118,18 +138,25 @@ def _worker(spec: WorkerSpec, parent: int, joints, alive, poses, control) -> Non
     )
     tracker = tracker_for(camera, robot)  # the chessboard's Tracker, or ChArUco's
     period = 1.0 / spec.rate_hz
-    q = _read_joints(joints)  # published before the spawn
-    if q is None:
-        q = np.zeros(len(joints) - 1)
+    values = _read_joints(joints)  # published before the spawn
+    if values is None:
+        values = np.zeros(len(joints) - 1)
 
     while os.getppid() == parent:  # reparented: the service is gone
         t0 = time.monotonic()
         if alive.value:
             fresh = _read_joints(joints)
-            q = q if fresh is None else fresh  # torn on every try (cannot last): the last joints
+            values = values if fresh is None else fresh  # torn on every try (cannot last): the last joints
+            q_s, q_p, calibration = _unpack(values, spec.n_serial)
             t = time.monotonic()
-            left, right = images.pair(q[: spec.n_serial], q[spec.n_serial :])
-            tp = tracker.process(StereoFrame(left, right, t))
+            left, right = images.pair(q_s, q_p)
+
+            def predicted(q_s=q_s, q_p=q_p, calibration=calibration):
+                # What the kinematics expect with the calibration in force: it resolves a board whose
+                # half turn the colours cannot tell (evaluated only then, by the tracker).
+                return None if calibration is None else robot.forward(q_s, q_p, *calibration)
+
+            tp = tracker.process(StereoFrame(left, right, t), predicted=predicted)
             try:
                 poses.send(
                     (tp.timestamp, tp.valid, None if tp.T_camera_platform is None else tp.T_camera_platform.tolist(),
@@ -153,8 +180,9 @@ class TrackingProcess:
 
     def __init__(self, spec: WorkerSpec, on_pose: Callable[[TrackedPose], None]):
         ctx = mp.get_context("spawn")  # no fork of a process with threads and open files
-        # Raw shared memory, no lock: [sequence, q_serial..., q_parallel...] (see _write_joints).
-        self._joints = ctx.RawArray(ctypes.c_double, 1 + spec.n_serial + 3)
+        # Raw shared memory, no lock: [sequence, q_serial..., q_parallel..., calibration...]
+        # (see _write_joints, _pack).
+        self._joints = ctx.RawArray(ctypes.c_double, 1 + spec.n_serial + 3 + CALIBRATION_SLOTS)
         self._alive = ctx.RawValue(ctypes.c_bool, True)
         self._write_lock = threading.Lock()  # this process's writers (start, the tick); never shared
         self._poses, self._poses_child = ctx.Pipe(duplex=False)  # worker -> service
@@ -197,8 +225,10 @@ class TrackingProcess:
                 self._control_child.close()
             self._thread.start()
 
-    def publish_joints(self, q_serial, q_parallel) -> None:
-        values = np.array([*map(float, q_serial), *map(float, q_parallel)])
+    def publish_joints(self, q_serial, q_parallel, calibration: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        """The robot's joints now and the calibration in force ``(T_a, T_b)`` (None without one),
+        with which the worker predicts the board's pose to resolve an ambiguous half turn."""
+        values = _pack(q_serial, q_parallel, calibration)
         with self._write_lock:
             _write_joints(self._joints, values)
 

@@ -9,10 +9,11 @@ import signal
 import threading
 import time
 
+import numpy as np
 import pytest
 
 from app.hardware import SimulatedRobot
-from app.tracking_worker import TrackingProcess, WorkerSpec, _read_joints, _write_joints
+from app.tracking_worker import TrackingProcess, WorkerSpec, _pack, _read_joints, _unpack, _write_joints
 from calib_core.formats import default_robot, default_robot_description
 from calib_core.simulate import SimulationConfig
 
@@ -54,6 +55,28 @@ def test_the_seqlock_reads_what_was_written():
         assert list(_read_joints(buf)) == [float(k + i) for i in range(9)]
     buf[0] = 7.0  # a write in progress (odd): the reader gives up rather than wait
     assert _read_joints(buf, tries=3) is None
+
+
+def test_the_worker_receives_the_calibration_in_force_with_the_joints():
+    """What the tick publishes reaches the worker's side of the shared vector: the joints, and the
+    calibration in force (with which it predicts the board's pose to resolve an ambiguous half
+    turn), or none."""
+    truth = SimulationConfig()
+    tp = _tracking([])
+    q, p = _joints()
+    for calibration in (None, (truth.T_a, truth.T_b), None):
+        tp.publish_joints(q, p, calibration)
+        q_s, q_p, cal = _unpack(_read_joints(tp._joints), len(q))
+        np.testing.assert_array_equal(q_s, q)
+        np.testing.assert_array_equal(q_p, p)
+        if calibration is None:
+            assert cal is None
+        else:
+            np.testing.assert_array_equal(cal[0], truth.T_a)
+            np.testing.assert_array_equal(cal[1], truth.T_b)
+    tp.stop()
+    # The flag, not the values, says "none": a zero calibration is not a calibration.
+    assert _unpack(_pack(q, p, None), len(q))[2] is None
 
 
 def test_a_sigint_at_spawn_does_not_reach_the_worker():
