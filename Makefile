@@ -50,7 +50,7 @@ $(CHROMIUM):
 # One BLAS thread per process: two workers and the services they start share two cores, and
 # OpenBLAS's spinning threads made a numpy-heavy test 4x slower.
 test: $(STAMP) $(BROWSER)
-	OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(BIN)/python -m pytest -n 2 --dist loadgroup
+	OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(BIN)/python -m pytest -n 2 --dist loadgroup --durations=15
 
 # Property tests with new random examples (the suite itself draws the same ones on every run).
 explore: $(STAMP)

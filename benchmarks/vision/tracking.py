@@ -9,6 +9,7 @@ Times in s inside, ms in the results (:func:`vision.scene.ms_stats`); distances 
 
 from __future__ import annotations
 
+import inspect
 import itertools
 from collections.abc import Callable
 
@@ -40,6 +41,9 @@ from vision.scene import (
 
 FPS = 60.0  # frame rate of the rendered trajectories (and the target)
 TARGET_FPS = 60.0
+TRACKER_REFINE = inspect.signature(Tracker).parameters["subpixel"].default
+"""The tracker's own sub-pixel step (``cornerSubPix``: the saddle fit costs ~10× a frame), which the
+step-by-step rows use too; ``detect_board``'s one-shot default is the fit."""
 SB_FLAGS = cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY  # what detect_board(detector="sb") uses
 WRONG_MM = 1.0  # a valid tracked pose farther than this from the truth is counted as wrong
 JUMPS = ((0.2, 0.0), (0.35, 0.0), (0.5, 0.0), (0.5, 0.5), (0.75, 0.0), (1.0, 0.0), (0.0, 1.0), (2.0, 0.0))
@@ -188,7 +192,10 @@ def tracking_benchmark(camera: StereoCamera, n: dict, log: Log) -> dict:
     window_fail = 0
     log(f"[1] window path on {len(idx)} consecutive pairs …")
     for i in idx:
-        prev = [detect_board(img, ROWS, COLS, thorough=False) for img in (frames[i].left, frames[i].right)]
+        prev = [
+            detect_board(img, ROWS, COLS, thorough=False, refine=TRACKER_REFINE)
+            for img in (frames[i].left, frames[i].right)
+        ]
         if not all(d.ok for d in prev):
             window_fail += 1
             continue
@@ -196,7 +203,9 @@ def tracking_benchmark(camera: StereoCamera, n: dict, log: Log) -> dict:
         cur = (frames[i + 1].left, frames[i + 1].right)
         t_det, dets = [], []
         for img, roi in zip(cur, rois, strict=True):
-            s, d = timed(lambda img=img, roi=roi: detect_board(img, ROWS, COLS, roi=roi, thorough=False))
+            s, d = timed(
+                lambda img=img, roi=roi: detect_board(img, ROWS, COLS, roi=roi, thorough=False, refine=TRACKER_REFINE)
+            )
             t_det.append(s)
             dets.append(d)
         if not all(d.ok for d in dets):
@@ -233,7 +242,9 @@ def tracking_benchmark(camera: StereoCamera, n: dict, log: Log) -> dict:
         full_methods.append(r.method if r.valid else "lost")
         if r.valid and r.method == "full":
             full_s.append(s)
-        det_full.append(timed(lambda i=i: detect_board(frames[i].left, ROWS, COLS, thorough=False))[0])
+        det_full.append(
+            timed(lambda i=i: detect_board(frames[i].left, ROWS, COLS, thorough=False, refine=TRACKER_REFINE))[0]
+        )
     res["full_classic"] = ms_stats(full_s)
     res["full_classic"]["methods"] = {m: full_methods.count(m) for m in set(full_methods)}
     res["detect_full_classic"] = ms_stats(det_full)
@@ -253,7 +264,12 @@ def tracking_benchmark(camera: StereoCamera, n: dict, log: Log) -> dict:
             det_c.append(
                 float(
                     np.median(
-                        [timed(lambda img=img: detect_board(img, ROWS, COLS, thorough=False))[0] for _ in range(3)]
+                        [
+                            timed(lambda img=img: detect_board(img, ROWS, COLS, thorough=False, refine=TRACKER_REFINE))[
+                                0
+                            ]
+                            for _ in range(3)
+                        ]
                     )
                 )
             )
