@@ -36,7 +36,7 @@ from ..robot import pattern_grid
 from ..se3 import Array
 from .camera import StereoCamera
 from .detect import BORDER_MARGIN_PX, as_gray
-from .measure import MeasurementError, StereoMeasurement, measure_detections
+from .measure import MeasurementError, StereoMeasurement, measure_detections, remeasure_with
 
 MIN_CORNERS = 6
 """Fewest corners (seen in both images, not all on one line) that make a measurement: a plane's
@@ -330,29 +330,11 @@ def remeasure_charuco_poses(
 ) -> tuple[dict, dict[int, str]]:
     """:func:`~.measure.remeasure_poses` for a ChArUco board: every pose's points (with ``ids``,
     per-point covariance) measured from its stereo images; failed poses are left out, with why."""
-    from .measure import read_image
 
-    out = dict(measurements)
-    poses, failed = [], {}
-    for i, pose in enumerate(measurements.get("poses", [])):
-        images = pose.get("images") if isinstance(pose, dict) else None
-        if not isinstance(images, dict) or "left" not in images or "right" not in images:
-            raise InputError(f"poses[{i}]: no 'images' with 'left' and 'right' to measure")
-        left = read_image(Path(base_dir) / images["left"], camera)
-        right = read_image(Path(base_dir) / images["right"], camera)
-        try:
-            m = measure_charuco_pair(camera, left, right, spec)
-        except MeasurementError as exc:
-            failed[i] = f"{exc.status}: {exc}"
-            continue
-        drop = ("points_camera", "points_covariance", "T_camera_platform", "ids", "ordered")
-        new = {k: v for k, v in pose.items() if k not in drop}
-        new["points_camera"] = m.points_camera.tolist()
-        new["points_covariance"] = m.covariance.tolist()
-        new["ids"] = m.ids.tolist()
-        poses.append(new)
-    out["poses"] = poses
-    return out, failed
+    def measure_one(left: np.ndarray, right: np.ndarray) -> CharucoMeasurement:
+        return measure_charuco_pair(camera, left, right, spec)
+
+    return remeasure_with(measurements, base_dir, camera, measure_one)
 
 
 # ------------------------------------------------------------------------------ tracking

@@ -308,6 +308,25 @@ def remeasure_poses(
     index, why its pair failed; failed poses are left out of the new file, never kept with stale
     points.
     """
+    return remeasure_with(
+        measurements,
+        base_dir,
+        camera,
+        lambda left, right: measure_pair(
+            camera, left, right, rows, cols, pattern, detector=detector, printed_face=printed_face
+        ),
+    )
+
+
+STALE_POSE_KEYS = ("points_camera", "points_covariance", "T_camera_platform", "half_turn_ambiguous", "ids", "ordered")
+"""What a re-measured pose no longer keeps from before (its new points replace them)."""
+
+
+def remeasure_with(
+    measurements: dict, base_dir: str | Path, camera: StereoCamera, measure_one
+) -> tuple[dict, dict[int, str]]:
+    """The loop of :func:`remeasure_poses` with any board: ``measure_one(left, right)`` measures one
+    pair (a :class:`StereoMeasurement`, ChArUco's with ``ids``) or raises :class:`MeasurementError`."""
     out = dict(measurements)
     poses, failed = [], {}
     for i, pose in enumerate(measurements.get("poses", [])):
@@ -317,15 +336,16 @@ def remeasure_poses(
         left = read_image(Path(base_dir) / images["left"], camera)
         right = read_image(Path(base_dir) / images["right"], camera)
         try:
-            m = measure_pair(camera, left, right, rows, cols, pattern, detector=detector, printed_face=printed_face)
+            m = measure_one(left, right)
         except MeasurementError as exc:
             failed[i] = f"{exc.status}: {exc}"
             continue
-        stale = ("points_camera", "points_covariance", "T_camera_platform", "half_turn_ambiguous")
-        new = {k: v for k, v in pose.items() if k not in stale}
+        new = {k: v for k, v in pose.items() if k not in STALE_POSE_KEYS}
         new["points_camera"] = m.points_camera.tolist()
         new["points_covariance"] = m.covariance.tolist()
-        if m.half_turn_ambiguous:
+        if getattr(m, "ids", None) is not None:
+            new["ids"] = m.ids.tolist()
+        if getattr(m, "half_turn_ambiguous", False):
             new["half_turn_ambiguous"] = True
         poses.append(new)
     out["poses"] = poses
