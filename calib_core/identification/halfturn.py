@@ -39,6 +39,7 @@ from ..formats import MIN_POSES, MeasurementSet, Pose
 from ..registration import umeyama
 from ..se3 import Array
 from .initial import robot_world_hand_eye
+from .problem import flange_and_platform
 
 DECISIVE_RATIO = 4.0
 """The rejected order of an ambiguous pose must fit its corners at least this many times worse (RMS)."""
@@ -78,9 +79,10 @@ class _Orders:
         self.Y = np.stack([ms.poses[i].points_camera for i in amb])  # (A, N, 3), as given
         self.Y_rev = self.Y[:, ::-1]
         self.T_fit = np.stack([umeyama(X, self.Y), umeyama(X, self.Y_rev)])  # (2, A, 4, 4)
-        self.G = robot.serial.forward_kinematics(np.stack([ms.poses[i].q_serial for i in amb]))
-        self.P = robot.parallel.platform_position(np.stack([ms.poses[i].q_parallel for i in amb]))
+        G, P = flange_and_platform(ms)  # joint poses or reported flange poses (contract §8)
+        self.G, self.P = G[amb], P[amb]
         self.X = X
+        self.robot = robot
 
     def predicted(self, T_a: Array, T_b: Array) -> Array:
         """``T_a G_i T_b F_parallel(p_i)`` (A, 4, 4)."""
@@ -90,13 +92,11 @@ class _Orders:
         """(A, 2) rotation angle between the prediction and each order's rigid fit, rad."""
         R = self.predicted(T_a, T_b)[:, :3, :3]
         Rf = self.T_fit[..., :3, :3]  # (2, A, 3, 3)
-        c = (np.einsum("aij,oaij->ao", R, Rf) - 1.0) / 2.0
-        return np.arccos(np.clip(c, -1.0, 1.0))
+        return se3.rotation_angle(np.swapaxes(R, -1, -2)[None] @ Rf).T
 
     def rms(self, T_a: Array, T_b: Array) -> Array:
         """(A, 2) corner RMS (mm) of each order against the prediction."""
-        T = self.predicted(T_a, T_b)
-        pred = self.X @ np.swapaxes(T[:, :3, :3], 1, 2) + T[:, None, :3, 3]  # (A, N, 3)
+        pred = self.robot.pattern_in_camera(self.predicted(T_a, T_b))  # (A, N, 3)
         return np.stack(
             [np.sqrt(np.mean(np.sum((Y - pred) ** 2, axis=2), axis=1)) for Y in (self.Y, self.Y_rev)], axis=1
         )
@@ -117,9 +117,9 @@ def _consensus(ms: MeasurementSet, amb: list[int], orders: _Orders) -> Array | N
                 for i in known
             ]
         )
-        P_known = robot.parallel.platform_position(np.stack([ms.poses[i].q_parallel for i in known]))
-        M_known = T_known @ se3.translation(-P_known)
-        G_known = robot.serial.forward_kinematics(np.stack([ms.poses[i].q_serial for i in known]))
+        G_all, P_all = flange_and_platform(ms)
+        M_known = T_known @ se3.translation(-P_all[known])
+        G_known = G_all[known]
     else:
         M_known, G_known = np.empty((0, 4, 4)), np.empty((0, 4, 4))
     best, best_score = None, np.inf

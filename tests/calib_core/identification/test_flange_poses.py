@@ -40,6 +40,19 @@ def test_noise_free_flange_poses_give_the_truth():
         np.testing.assert_allclose(res.T_b, data.T_b, atol=1e-6)
 
 
+def test_flange_poses_flagged_half_turn_ambiguous_are_resolved():
+    """Contract §7 with §8: poses whose corners may be in reverse order are resolved from the
+    reported flange poses (no serial arm to ask), the reversed ones named in ``poses_reversed``."""
+    meas, data = _data(n_poses=12, seed=4, lateral_mm=0, depth_mm=0, robot_translation_mm=0, robot_rotation_rad=0)
+    for i in (2, 7):
+        meas["poses"][i]["half_turn_ambiguous"] = True
+    meas["poses"][7]["points_camera"] = meas["poses"][7]["points_camera"][::-1]
+    res = calibrate(parse_measurements(meas))
+    assert res.poses_reversed == [7]
+    np.testing.assert_allclose(res.T_a, data.T_a, atol=1e-6)
+    np.testing.assert_allclose(res.T_b, data.T_b, atol=1e-6)
+
+
 def test_points_ml_with_robot_noise_is_within_its_std_and_reports_the_noise():
     meas, data = _data(n_poses=40, seed=4)
     res = calibrate(parse_measurements(meas))
