@@ -12,6 +12,7 @@ import hashlib
 import secrets
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from sqlalchemy import select
@@ -77,8 +78,10 @@ class TokenCache:
     a database query (~0.5 ms on SQLite). A revoked token stops working within ``ttl_s``; unknown
     tokens are never cached (a flood of random tokens cannot grow it)."""
 
-    def __init__(self, db: Database, ttl_s: float = 5.0, max_entries: int = 1024):
-        self.db, self.ttl_s, self.max_entries = db, ttl_s, max_entries
+    def __init__(
+        self, db: Database, ttl_s: float = 5.0, max_entries: int = 1024, *, clock: Callable[[], float] = time.monotonic
+    ):
+        self.db, self.ttl_s, self.max_entries, self.clock = db, ttl_s, max_entries, clock
         self._hits: dict[str, tuple[Principal, float]] = {}
         self._lock = threading.Lock()
 
@@ -87,7 +90,7 @@ class TokenCache:
         if not token or len(token) > 256:
             return None
         hit = self._hits.get(token_hash(token))
-        return hit[0] if hit is not None and hit[1] > time.monotonic() else None
+        return hit[0] if hit is not None and hit[1] > self.clock() else None
 
     def authenticate(self, token: str) -> Principal | None:
         """The token's principal: from the cache, else from the database (a blocking query)."""
@@ -96,7 +99,7 @@ class TokenCache:
         hit = self.cached(token)
         if hit is not None:
             return hit
-        key, now = token_hash(token), time.monotonic()
+        key, now = token_hash(token), self.clock()
         principal = authenticate(self.db, token)
         with self._lock:
             if principal is None:

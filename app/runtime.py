@@ -32,7 +32,6 @@ import numpy as np
 
 from app.events import EventHub
 from app.hardware import Hardware, make_hardware, simulator_truth
-from app.numbers import finite_or_none
 from app.services.audit import AuditStore
 from app.settings import Settings
 from app.stepped import InProcessTracking, SteppedClock
@@ -49,6 +48,7 @@ from app.supervisor import (
 )
 from app.tracking_worker import TrackingProcess, WorkerSpec, prioritise_this_thread
 from calib_core.formats import default_robot, default_robot_description, mean_position_error_mm, parse_robot
+from calib_core.numbers import finite_or_none
 from calib_core.robot import HybridRobot
 from calib_core.vision.tracking import TrackedPose
 

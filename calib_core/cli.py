@@ -109,18 +109,14 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     )
     if args.no_nominal:
         cfg.nominal = None
-    truth_path = args.truth or str(Path(args.output).with_suffix("")) + ".truth.json"
+    truth_path = _truth_path(args)
     board = None
     if images is not None:
         from .vision.camera import StereoCamera, default_stereo_camera
 
         board = robot.charuco if robot.charuco is not None else _rendered_board(raw, robot)
         cfg.view = cfg.view.seen_by(StereoCamera.load(args.stereo) if args.stereo else default_stereo_camera())
-        # Check the output folders now, not after rendering every image.
-        for path in (Path(args.output), Path(truth_path)):
-            folder = path.parent if str(path.parent) else Path(".")
-            if not folder.is_dir():
-                raise InputError(f"{path}: cannot write, the folder {folder} does not exist")
+        _check_folders(args.output, truth_path)  # now, not after rendering every image
     data = simulate(robot, raw, cfg)
     if images is not None:
         _write_images(images, cfg, data, board, Path(args.output), Path(truth_path), printed_face=robot.printed_face)
@@ -131,6 +127,19 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     extra = f", {2 * cfg.n_poses} images in {images}" if images is not None else ""
     sys.stderr.write(f"wrote {args.output} ({cfg.n_poses} poses) and {truth_path} (true xi_a {xi_a}){extra}\n")
     return 0
+
+
+def _truth_path(args: argparse.Namespace) -> str:
+    """``--truth``, or the output's name with ``.truth.json``."""
+    return args.truth or str(Path(args.output).with_suffix("")) + ".truth.json"
+
+
+def _check_folders(*paths: str) -> None:
+    """Refuse output paths whose folder does not exist, before any work is done."""
+    for path in map(Path, paths):
+        folder = path.parent if str(path.parent) else Path(".")
+        if not folder.is_dir():
+            raise InputError(f"{path}: cannot write, the folder {folder} does not exist")
 
 
 GENERIC_ROBOT = "generic"
@@ -159,11 +168,8 @@ def _simulate_generic(args: argparse.Namespace) -> int:
         robot_translation_mm=args.robot_translation_noise,
         robot_rotation_rad=args.robot_rotation_noise,
     )
-    truth_path = args.truth or str(Path(args.output).with_suffix("")) + ".truth.json"
-    for path in (Path(args.output), Path(truth_path)):
-        folder = path.parent if str(path.parent) else Path(".")
-        if not folder.is_dir():
-            raise InputError(f"{path}: cannot write, the folder {folder} does not exist")
+    truth_path = _truth_path(args)
+    _check_folders(args.output, truth_path)
     data = simulate_flange(cfg)
     write_json_atomic(args.output, data.measurements)
     write_json_atomic(truth_path, data.truth)
@@ -362,10 +368,7 @@ def _cmd_stereo_calibrate(args: argparse.Namespace) -> int:
     from .formats import write_json_atomic, write_text_atomic
     from .vision.stereo_calibration import format_stereo_report, stereo_calibrate
 
-    for path in (args.output, args.json):
-        folder = Path(path).parent if path and str(Path(path).parent) else Path(".")
-        if path and not folder.is_dir():
-            raise InputError(f"{path}: cannot write, the folder {folder} does not exist")
+    _check_folders(*(path for path in (args.output, args.json) if path))
     cal = stereo_calibrate(
         args.folder, args.rows, args.cols, args.square, detector=args.detector, keep_outliers=args.keep_outliers
     )

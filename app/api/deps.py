@@ -67,43 +67,22 @@ CanEditRegions = Annotated[Principal, Depends(require("regions"))]
 CanView = Annotated[Principal, Depends(require("view"))]
 
 
-async def _runtime(request: Request) -> Runtime:
-    return request.app.state.runtime
+def _app_state(name: str):
+    """A dependency giving ``request.app.state.<name>`` (a service the lifespan built). Async: an
+    attribute lookup, which FastAPI would otherwise run in its thread pool (a hop per request)."""
+
+    async def dependency(request: Request):
+        return getattr(request.app.state, name)
+
+    dependency.__name__ = f"app_state_{name}"
+    return dependency
 
 
-async def _sessions(request: Request) -> SessionService:
-    return request.app.state.sessions
-
-
-async def _capture(request: Request) -> CaptureService:
-    return request.app.state.capture
-
-
-async def _regions(request: Request) -> RegionService:
-    return request.app.state.regions
-
-
-async def _audit(request: Request) -> AuditStore:
-    return request.app.state.audit
-
-
-async def _hub(request: Request) -> EventHub:
-    return request.app.state.hub
-
-
-async def _settings(request: Request) -> Settings:
-    return request.app.state.settings
-
-
-async def _viewer(request: Request) -> Viewer | None:
-    return request.app.state.viewer
-
-
-RuntimeDep = Annotated[Runtime, Depends(_runtime)]
-SessionsDep = Annotated[SessionService, Depends(_sessions)]
-CaptureDep = Annotated[CaptureService, Depends(_capture)]
-RegionsDep = Annotated[RegionService, Depends(_regions)]
-AuditDep = Annotated[AuditStore, Depends(_audit)]
-HubDep = Annotated[EventHub, Depends(_hub)]
-SettingsDep = Annotated[Settings, Depends(_settings)]
-ViewerDep = Annotated[Viewer | None, Depends(_viewer)]
+RuntimeDep = Annotated[Runtime, Depends(_app_state("runtime"))]
+SessionsDep = Annotated[SessionService, Depends(_app_state("sessions"))]
+CaptureDep = Annotated[CaptureService, Depends(_app_state("capture"))]
+RegionsDep = Annotated[RegionService, Depends(_app_state("regions"))]
+AuditDep = Annotated[AuditStore, Depends(_app_state("audit"))]
+HubDep = Annotated[EventHub, Depends(_app_state("hub"))]
+SettingsDep = Annotated[Settings, Depends(_app_state("settings"))]
+ViewerDep = Annotated[Viewer | None, Depends(_app_state("viewer"))]

@@ -21,10 +21,10 @@ from starlette.concurrency import run_in_threadpool
 
 from app.errors import BoardNotMeasured, Busy, CameraUnavailable, CaptureInterrupted, CaptureTimeout, Conflict
 from app.events import EventHub
-from app.numbers import finite_or_none
 from app.runtime import Runtime
 from app.supervisor import Mode
 from calib_core.errors import HybridCalError, InputError
+from calib_core.numbers import finite_or_none
 from calib_core.vision.charuco import measure_charuco_pair
 from calib_core.vision.measure import MeasurementError, measure_pair, resolve_half_turn
 from calib_core.vision.tracking import StereoFrame

@@ -10,9 +10,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from app.numbers import finite_or_none
 from calib_core.identification.design import condition_number, flange_pose_information, pose_information
 from calib_core.identification.uncertainty import point_uncertainty
+from calib_core.numbers import finite_or_none
 from calib_core.robot import HybridRobot
 
 from .sessions import SessionService

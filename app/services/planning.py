@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 
 from app.errors import Conflict
-from app.numbers import finite_or_none
 from calib_core.identification.design import next_best_pose, pose_information
+from calib_core.numbers import finite_or_none
 from calib_core.vision.camera import StereoCamera
 from calib_core.workspace import TRACKABLE_VIEW, path_in_view, sample_poses
 

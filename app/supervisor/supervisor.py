@@ -141,7 +141,7 @@ class Change:
     @property
     def hold_reason(self) -> str | None:
         """Why the motion is held (the holding event's reason), or None."""
-        return self._hold_reason
+        return self.reason if self.held else None
 
     @property
     def motion_permitted(self) -> bool:

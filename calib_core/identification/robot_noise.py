@@ -39,6 +39,7 @@ from scipy.special import gammaincinv
 
 from .. import se3
 from ..errors import ConvergenceError
+from ..numbers import finite_or_none
 from ..se3 import Array
 from .points_ml import FitResult, Noise, _predict, whitening_matrices
 from .problem import IterationLog, Problem
@@ -67,7 +68,7 @@ class RobotNoiseEstimate:
     @property
     def D(self) -> Array:
         """``diag(σ_t² I₃, σ_r² I₃)`` (6, 6), flange frame, ``(v, w)`` order."""
-        return np.diag([self.translation_mm**2] * 3 + [self.rotation_rad**2] * 3)
+        return flange_covariance((self.translation_mm**2, self.rotation_rad**2))
 
 
 @dataclass
@@ -81,7 +82,6 @@ class RobotNoiseFit:
     terms: _PoseTerms  # the per-pose quantities at the solution
     phi: Array  # (2,) (σ_t², σ_r²)
     pose_dof: Array  # (P,) 3 × corners per pose
-    flange_errors: Array  # (P, 6) ρ_i: each pose's flange error as the camera sees it (v mm, w rad)
     pose_rms_mm: Array  # (P,) each pose's corner residual RMS, camera frame
     history: list[dict] = field(default_factory=list)
 
@@ -103,8 +103,8 @@ class RobotNoiseFit:
             "robot_source": "estimated",
             "robot_translation_mm": self.robot.translation_mm,
             "robot_rotation_rad": self.robot.rotation_rad,
-            "robot_translation_se_mm": _finite_or_none(self.robot.translation_se_mm),
-            "robot_rotation_se_rad": _finite_or_none(self.robot.rotation_se_rad),
+            "robot_translation_se_mm": finite_or_none(self.robot.translation_se_mm),
+            "robot_rotation_se_rad": finite_or_none(self.robot.rotation_se_rad),
             "corner_rms_mm": {"robot": float(np.sqrt(var["robot"])), "camera": float(np.sqrt(var["camera"]))},
             "residual_share": {
                 "robot": float(var["robot"] / total) if total > 0 else 0.0,
@@ -166,12 +166,8 @@ class RobotNoiseFit:
 
 def _mahalanobis(rho: Array, C: Array, phi: Array) -> Array:
     """``ρᵢᵀ (Cᵢ + D(φ))⁻¹ ρᵢ`` per pose, (P,)."""
-    D = phi[0] * _SELECT[0] + phi[1] * _SELECT[1]
+    D = flange_covariance(phi)
     return np.einsum("pi,pi->p", rho, np.linalg.solve(C + D, rho[:, :, None])[:, :, 0])
-
-
-def _finite_or_none(x: float) -> float | None:
-    return float(x) if np.isfinite(x) else None
 
 
 @dataclass
@@ -258,6 +254,11 @@ def _levenberg_marquardt(
 _SELECT = (np.diag([1.0, 1, 1, 0, 0, 0]), np.diag([0.0, 0, 0, 1, 1, 1]))
 
 
+def flange_covariance(phi: Array) -> Array:
+    """``D = diag(σ_t² I₃, σ_r² I₃)`` (6, 6) of ``phi = (σ_t², σ_r²)``: flange frame, ``(v, w)`` order."""
+    return phi[0] * _SELECT[0] + phi[1] * _SELECT[1]
+
+
 def reml_robot_noise(rho: Array, C: Array, M: Array, phi: Array, *, iterations: int = 20) -> tuple[Array, Array]:
     """REML estimate of ``φ = (σ_t², σ_r²)`` from per-pose flange errors by Fisher scoring.
 
@@ -269,7 +270,7 @@ def reml_robot_noise(rho: Array, C: Array, M: Array, phi: Array, *, iterations: 
     phi = np.maximum(np.asarray(phi, float), 0.0)
     info = np.eye(2)
     for _ in range(iterations):
-        D = phi[0] * _SELECT[0] + phi[1] * _SELECT[1]
+        D = flange_covariance(phi)
         A = np.linalg.inv(C + D)  # (P, 6, 6)
         L = A @ M  # (P, 6, 12)
         F = (np.swapaxes(M, 1, 2) @ L).sum(axis=0)
@@ -340,7 +341,7 @@ def fit_with_robot_noise(prob: Problem, camera_fit: FitResult, *, on_iteration=N
     cov_phi = np.full((2, 2), np.nan)
     total_it, converged, outer = 0, True, 0
     for outer in range(1, MAX_OUTER + 1):
-        D = phi[0] * _SELECT[0] + phi[1] * _SELECT[1]
+        D = flange_covariance(phi)
         T_a, T_b, terms, it, converged = _levenberg_marquardt(prob, W, T_a, T_b, D, log, total_it)
         total_it += it
         new, cov_phi = reml_robot_noise(terms.rho, terms.C, terms.M, phi)
@@ -348,7 +349,7 @@ def fit_with_robot_noise(prob: Problem, camera_fit: FitResult, *, on_iteration=N
         phi = new
         if settled:
             break
-    D = phi[0] * _SELECT[0] + phi[1] * _SELECT[1]
+    D = flange_covariance(phi)
     terms = _pose_terms(prob, W, T_a, T_b, D)
     sigma = np.sqrt(phi)
     se = np.sqrt(np.clip(np.diag(cov_phi), 0, None)) / np.maximum(2 * sigma, 1e-300)
@@ -365,7 +366,6 @@ def fit_with_robot_noise(prob: Problem, camera_fit: FitResult, *, on_iteration=N
         terms=terms,
         phi=phi,
         pose_dof=3.0 * prob.points_per_pose,
-        flange_errors=terms.rho,
         pose_rms_mm=pose_rms,
         history=log.steps,
     )

@@ -22,18 +22,22 @@ from ..se3 import Array
 _KEYS = ("image_width", "image_height", "M1", "D1", "M2", "D2", "R", "T")
 
 
+NUMPY_PROJECTION_MIN_POINTS = 300  # below it cv2.projectPoints is cheaper (measured)
+
+
 def project_distorted(points: Array, M: Array, D: Array) -> Array:
     """Distorted pixels (N, 2) of points (N, 3) in one camera's frame: ``cv2.projectPoints``'s model.
 
     OpenCV's distortion model with 4, 5, 8 or 12 coefficients (k1 k2 p1 p2 [k3 [k4 k5 k6 [s1..s4]]]),
     ``fx``, ``fy``, ``cx``, ``cy`` of ``M`` (like OpenCV, no skew), and ``1/Z`` taken as 1 at Z = 0.
     In numpy because the Python binding of ``projectPoints`` always computes its (2N × 15)
-    Jacobian too: ~0.5 µs a point, 3/4 of a capture plan's time over 400 candidate poses; this
-    is ~6× faster and agrees to ~1e-9 px (tests/calib_core/vision/test_camera.py). The tilted
-    model (14 coefficients) goes to OpenCV.
+    Jacobian too: ~0.5 µs a point, 3/4 of a capture plan's time over 400 candidate poses; numpy
+    is ~20× faster there (21 600 points) and agrees to ~1e-9 px (tests/calib_core/vision/
+    test_camera.py). Below ~300 points numpy's fixed cost loses (54 corners: ~60 µs against
+    ~19 µs), so small batches (tracking's) and the tilted model (14 coefficients) go to OpenCV.
     """
     D = np.asarray(D, dtype=float).ravel()
-    if len(D) not in (4, 5, 8, 12):
+    if len(D) not in (4, 5, 8, 12) or len(points) < NUMPY_PROJECTION_MIN_POINTS:
         px, _ = cv2.projectPoints(points, np.zeros(3), np.zeros(3), M, D)
         return px.reshape(-1, 2)
     k = np.zeros(12)

@@ -35,8 +35,9 @@ from ..errors import InputError
 from ..robot import pattern_grid
 from ..se3 import Array
 from .camera import StereoCamera
-from .detect import BORDER_MARGIN_PX, as_gray
+from .detect import BORDER_MARGIN_PX, as_gray, board_roi
 from .measure import MeasurementError, StereoMeasurement, measure_detections, remeasure_with
+from .tracking import TrackedPose, Tracker
 
 MIN_CORNERS = 6
 """Fewest corners (seen in both images, not all on one line) that make a measurement: a plane's
@@ -216,7 +217,7 @@ def corner_set_problem(spec: CharucoSpec, ids: Array, *, min_corners: int = MIN_
     """Why corners ``ids`` cannot give a pose (too few, or all on one line); empty if they can."""
     if len(ids) < min_corners:
         return f"only {len(ids)} ChArUco corners found, at least {min_corners} are needed"
-    xy = spec.points()[ids, :2]
+    xy = _points(spec)[ids, :2]
     s = np.linalg.svd(xy - xy.mean(axis=0), compute_uv=False)
     if s[1] < 1e-6 * max(s[0], 1.0):
         return f"the {len(ids)} ChArUco corners found lie on one line: the board's pose is undetermined"
@@ -313,7 +314,7 @@ def measure_charuco_pair(
     if why:
         raise MeasurementError(f"corners seen in both images: {why.replace('found', 'in common')}", "not_found")
     try:
-        m = measure_detections(camera, spec.points()[ids], lp, rp, pixel_sigma=pixel_sigma, refine=refine)
+        m = measure_detections(camera, _points(spec)[ids], lp, rp, pixel_sigma=pixel_sigma, refine=refine)
     except MeasurementError as exc:
         if "shape" not in str(exc):
             raise
@@ -410,8 +411,6 @@ class CharucoTracker:
         """The platform pose in one frame (a :class:`~.tracking.TrackedPose`), or why there is none.
 
         ``predicted`` is the chessboard tracker's half-turn hint; ids leave nothing to resolve."""
-        from .detect import board_roi
-        from .tracking import TrackedPose
 
         attempts: list[tuple[str, object]] = []
         pred = self._predicted(frame)
@@ -454,8 +453,6 @@ def tracker_for(camera: StereoCamera, robot, **options):
     :class:`CharucoTracker` for a ChArUco board, else the chessboard :class:`~.tracking.Tracker`."""
     if robot.charuco is not None:
         return CharucoTracker(camera, robot.charuco, **options)
-    from .tracking import Tracker
-
     return Tracker(
         camera, robot.pattern, robot.pattern_rows, robot.pattern_cols, printed_face=robot.printed_face, **options
     )

@@ -39,7 +39,7 @@ import numpy as np
 from ..errors import HybridCalError, InputError
 from ..se3 import Array
 from .camera import StereoCamera
-from .detect import REFINERS, BoardDetection, board_roi, check_board, detect_board, verify_grid
+from .detect import REFINERS, BoardDetection, board_roi, check_board, check_printed_face, detect_board, verify_grid
 from .measure import MeasurementError, align_half_turns, measure_detections, read_image, resolve_half_turn
 from .subpixel import grid_angles, grid_spacing, refine_corners
 
@@ -210,6 +210,7 @@ class Tracker:
         self.subpixel = subpixel
         self.camera, self.pattern, self.rows, self.cols = camera, np.asarray(pattern, float), rows, cols
         self.detector, self.pixel_sigma, self.refine = detector, pixel_sigma, refine
+        check_printed_face(printed_face)  # at construction, not on every frame's detect_board
         self.printed_face = printed_face
         self._last: tuple[Array, Array, Array] | None = None  # pose, left px, right px
         self._motion: tuple[Array, Array] | None = None  # left, right px moved between the last two frames

@@ -65,18 +65,18 @@ def test_a_wrong_revoked_or_oversized_token_is_not_authenticated(tmp_path):
 
 
 def test_the_token_cache_answers_from_memory_and_forgets_a_revoked_token_after_its_ttl(tmp_path):
-    import time
-
     from app.auth import TokenCache
 
     db = open_database(f"sqlite:///{tmp_path / 'f.sqlite3'}")
     token = create_token(db, "technician")
-    cache = TokenCache(db, ttl_s=0.2)
+    now = [100.0]  # the cache's clock, stepped by the test (a busy machine cannot age it early)
+    cache = TokenCache(db, ttl_s=0.2, clock=lambda: now[0])
     assert cache.authenticate(token).role == "technician"
     with db.session() as s:
         s.scalars(select(ApiToken)).one().revoked = True
+    now[0] += 0.19
     assert cache.authenticate(token) is not None  # still cached: revocation takes up to ttl_s
-    time.sleep(0.25)
+    now[0] += 0.02
     assert cache.authenticate(token) is None
     assert cache.authenticate("hc_" + "x" * 40) is None and len(cache._hits) == 0  # misses are not cached
 

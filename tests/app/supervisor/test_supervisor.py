@@ -733,6 +733,7 @@ def test_stale_tracking_holds_a_calibration_inside_the_mode_until_it_is_fresh_fo
     assert rig.sup.mode is Mode.CALIBRATING and rig.sup.held and not rig.sup.motion_permitted
     assert rig.sup.alarms[-1].name == "tracking_stale" and rig.sup.alarms[-1].priority == "medium"
     assert len(stops) == 1 and stops[0].event is Event.TRACKING_STALE  # the robot is stopped at once
+    assert stops[0].hold_reason == rig.sup.hold_reason and stops[0].hold_reason  # the listener sees why
     n = rig.config.fresh_frames_to_resume
     for k in range(n):
         rig.clock.advance(1 / 30)

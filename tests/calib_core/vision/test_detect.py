@@ -126,8 +126,8 @@ def test_order_corners_restores_pattern_order_from_any_reading(sweep, reading):
     for case in sweep[::3]:
         image, truth = case["images"][0], case["truth"][0]
         read = READINGS[reading](truth.reshape(ROWS, COLS, 2)).reshape(-1, 2)
-        ordered, why = order_corners(image, read, ROWS, COLS)
-        assert ordered is not None, why
+        ordered, ambiguous = order_corners(image, read, ROWS, COLS)
+        assert not ambiguous, f"pose {case['k']}: the colours did not decide"
         np.testing.assert_array_equal(ordered, truth, err_msg=f"pose {case['k']}")
 
 

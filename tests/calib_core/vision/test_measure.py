@@ -102,7 +102,9 @@ def test_3d_error_is_what_the_pixel_noise_explains(stereo, measured):
     """
     cases = _ok(measured)
     sigma = float(np.sqrt(np.mean(_pixel_errors(cases) ** 2)))  # per coordinate
-    assert 0.001 < sigma < 0.2  # the saddle fit gives ≈ 0.003 px per coordinate on these renders
+    assert 0.001 < sigma < 0.02, (
+        sigma
+    )  # the saddle fit: ≈ 0.003 px per coordinate on these renders (cornerSubPix ≈ 0.03)
     err2 = np.concatenate([np.sum((c["refined"].points_camera - c["X"]) ** 2, axis=1) for c in cases])
     rng = np.random.default_rng(21)
     ref2 = []
