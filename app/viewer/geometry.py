@@ -9,6 +9,7 @@ points — is :mod:`app.supervisor.regions`'), the initial camera, the panel's m
 from __future__ import annotations
 
 import html
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -153,13 +154,16 @@ def capsule_mesh(a: Array, b: Array, radius: float, *, segments: int = 24, rings
     return verts, np.vstack(faces)
 
 
-def initial_view(points_m: Array, up: Array, fov_rad: float, *, elevation_rad: float = 0.35) -> tuple[Array, Array]:
+def initial_view(
+    points_m: Array, up: Array, fov_rad: float, *, elevation_rad: float = 0.35, min_radius: float = 0.1
+) -> tuple[Array, Array]:
     """A camera ``(position, look_at)`` (3,) each, scene units, that sees every point of
     ``points_m`` (N, 3): looking at their bounding box's centre from the side (perpendicular to
-    ``up``, raised by ``elevation_rad``), far enough that their bounding sphere fits ``fov_rad``."""
+    ``up``, raised by ``elevation_rad``), far enough that their bounding sphere (at least
+    ``min_radius``) fits ``fov_rad``."""
     up = _unit_or(np.asarray(up, dtype=float), np.array([0.0, 0.0, 1.0]))
     centre = 0.5 * (points_m.min(axis=0) + points_m.max(axis=0))
-    radius = max(float(np.linalg.norm(points_m - centre, axis=1).max()), 0.1)
+    radius = max(float(np.linalg.norm(points_m - centre, axis=1).max()), min_radius)
     side = perpendicular(up)
     side = _unit_or(side + np.cross(up, side), side)  # 45° between two horizontal directions
     direction = np.cos(elevation_rad) * side + np.sin(elevation_rad) * up
@@ -199,3 +203,218 @@ def mode_html(mode: str, reason: str) -> str:
         f'font-weight:600">Mode: {html.escape(mode)}</div>'
         f'<div style="font-size:0.85em;opacity:0.8;margin-top:2px">{html.escape(reason or "")}</div>'
     )
+
+
+# --------------------------------------------------------------------------- registration
+# What the scene draws of a registration of the patient's anatomy (contract §9): everything in the
+# camera frame, mm. Fiducial residuals and surface distances are graded by the FLE when known: a
+# residual the size of the FLE is what localisation noise gives; twice it is suspect.
+REGISTRATION_GREEN_MM = 0.5  # without an FLE: green below 0.5 mm, red above 1 mm
+REGISTRATION_RED_MM = 1.0
+TRE_SCALES = (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000)
+TRE_MIN_RADIUS_MM = 2.0  # a predicted-TRE sphere drawn smaller than this is lost on a 200 mm bone
+TRE_COLOR: RGB = (60, 170, 230)
+EXCLUDED_COLOR: RGB = (140, 140, 140)
+BONE_COLOR: RGB = (230, 220, 195)
+
+
+def place_points(T: Array, points: Array) -> Array:
+    """Points ``(N, 3)`` mapped by the rigid transform ``T`` (4, 4): ``R p + t`` for each (e.g. model
+    (CT) frame into the camera frame by ``T_camera_model``)."""
+    T = np.asarray(T, dtype=float)
+    return np.asarray(points, dtype=float) @ T[:3, :3].T + T[:3, 3]
+
+
+def registration_thresholds(fle_mm: float | None) -> tuple[float, float]:
+    """``(green_below_mm, red_above_mm)`` of the registration's colour scale: ``(FLE, 2·FLE)`` for a
+    positive finite FLE, else ``(0.5, 1.0)`` mm."""
+    if fle_mm is not None and np.isfinite(fle_mm) and fle_mm > 0:
+        return float(fle_mm), 2.0 * float(fle_mm)
+    return REGISTRATION_GREEN_MM, REGISTRATION_RED_MM
+
+
+def graded_colors(length_mm: Array, green_below_mm: float, red_above_mm: float) -> Array:
+    """Colours ``(N, 3)`` uint8 of lengths ``(N,)`` mm: green up to ``green_below_mm``, amber halfway
+    to ``red_above_mm``, red from it on (linear between; monotone in the length as
+    :func:`residual_colors`)."""
+    lo = float(green_below_mm)
+    hi = max(float(red_above_mm), lo + 1e-12)
+    t = (np.asarray(length_mm, dtype=float) - lo) / (hi - lo)
+    return residual_colors(np.clip(t, 0.0, 1.0), 1.0)
+
+
+def tre_scale(rms_mm: Sequence[float], min_radius_mm: float = TRE_MIN_RADIUS_MM) -> int:
+    """One magnification (from :data:`TRE_SCALES`) for every predicted-TRE sphere: the smallest that
+    draws the smallest RMS TRE at least ``min_radius_mm`` (the largest scale if none does). One
+    factor for all keeps the spheres' sizes comparable."""
+    values = [float(v) for v in rms_mm if np.isfinite(v) and v > 0]
+    if not values:
+        return 1
+    smallest = min(values)
+    for s in TRE_SCALES:
+        if smallest * s >= min_radius_mm:
+            return s
+    return TRE_SCALES[-1]
+
+
+@dataclass(frozen=True)
+class TargetDrawing:
+    name: str
+    centre: Array  # (3,) camera frame, mm
+    rms_mm: float  # predicted RMS TRE
+    radius_mm: float  # drawn: rms_mm × the drawing's tre_scale
+
+
+@dataclass(frozen=True)
+class RegistrationDrawing:
+    """What the scene draws of a registration; camera frame, mm."""
+
+    T_camera_model: Array  # (4, 4)
+    mesh_vertices: Array | None  # (V, 3) the bone mesh placed at T_camera_model
+    mesh_faces: Array | None  # (F, 3)
+    fiducials_predicted: Array  # (N, 3) the model fiducials mapped into the camera frame
+    fiducials_measured: Array  # (N, 3) as digitised
+    fiducial_names: list[str]
+    fiducial_errors_mm: Array  # (N,) |T·model − measured|, excluded ones too
+    excluded: Array  # (N,) bool: left out of the fit
+    fiducial_colors: Array  # (N, 3) uint8, graded; excluded ones grey
+    surface_points: Array | None  # (M, 3)
+    surface_distances_mm: Array | None  # (M,) to the placed mesh
+    surface_colors: Array | None  # (M, 3) uint8, graded
+    targets: list[TargetDrawing]
+    tre_scale: int
+    check_names: list[str]
+    check_measured: Array  # (K, 3)
+    check_predicted: Array  # (K, 3)
+    check_errors_mm: Array  # (K,)
+    check_colors: Array  # (K, 3) uint8, graded
+    thresholds_mm: tuple[float, float]  # (green below, red above)
+
+
+def _points(value, where: str, *, n: int | None = None) -> Array:
+    a = np.asarray(value, dtype=float)
+    if a.ndim != 2 or a.shape[1] != 3 or (n is not None and len(a) != n):
+        want = f"({n}, 3)" if n is not None else "(N, 3)"
+        raise ValueError(f"{where}: expected {want} points, got shape {a.shape}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"{where}: contains a non-finite value")
+    return a
+
+
+def registration_drawing(
+    payload: dict, vertices: Array | None = None, faces: Array | None = None
+) -> RegistrationDrawing:
+    """The drawing of a stored registration ``payload`` (``POST /registrations``' answer: the
+    contract §9 result with ``fiducials``, ``excluded``, ``check_points``, ``surface_points`` and
+    ``surface_distances_mm``) and its bone mesh (``vertices`` (V, 3) mm, ``faces`` (F, 3), model
+    frame; None: no mesh drawn). Surface distances the payload lacks are measured to the mesh.
+    Raises ValueError for a payload it cannot draw (missing keys, wrong shapes, non-finite values,
+    a non-rigid transform)."""
+    try:
+        T = np.asarray(payload["T_camera_model"], dtype=float)
+        fid = payload["fiducials"]
+        model = fid["model"]
+        measured = fid["measured"]
+    except (KeyError, TypeError) as exc:
+        raise ValueError(
+            f"the registration lacks {exc} (T_camera_model and fiducials.model/measured are needed)"
+        ) from None
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        raise ValueError(f"T_camera_model must be a finite 4×4 matrix, got shape {T.shape}")
+    R = T[:3, :3]
+    if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0 or not np.allclose(T[3], [0, 0, 0, 1]):
+        raise ValueError("T_camera_model must be a rigid transform (a rotation and a translation)")
+    X = _points(model, "fiducials.model")
+    Y = _points(measured, "fiducials.measured", n=len(X))
+    n = len(X)
+    excluded = np.zeros(n, dtype=bool)
+    for i in payload.get("excluded") or []:
+        if not (isinstance(i, int) and 0 <= i < n):
+            raise ValueError(f"excluded: {i!r} is not a fiducial index (0 to {n - 1})")
+        excluded[i] = True
+    names = payload.get("fiducial_names")
+    names = [str(s) for s in names] if names and len(names) == n else [f"F{i + 1}" for i in range(n)]
+    green, red = registration_thresholds(payload.get("fle_mm"))
+    predicted = place_points(T, X)
+    errors = np.linalg.norm(predicted - Y, axis=1)
+    fid_colors = graded_colors(errors, green, red)
+    fid_colors[excluded] = EXCLUDED_COLOR
+
+    mesh_v = mesh_f = None
+    if vertices is not None:
+        V = _points(vertices, "mesh vertices")
+        F = np.asarray(faces, dtype=np.int64)
+        if F.ndim != 2 or F.shape[1] != 3 or len(F) == 0 or F.min() < 0 or F.max() >= len(V):
+            raise ValueError(f"mesh faces: expected (F, 3) indices of the {len(V)} vertices")
+        mesh_v, mesh_f = place_points(T, V), F
+
+    surf = dist = surf_colors = None
+    if payload.get("surface_points") is not None:
+        surf = _points(payload["surface_points"], "surface_points")
+        if payload.get("surface_distances_mm") is not None:
+            dist = np.asarray(payload["surface_distances_mm"], dtype=float)
+            if dist.shape != (len(surf),) or not np.isfinite(dist).all():
+                raise ValueError(f"surface_distances_mm: expected {len(surf)} finite distances")
+        elif vertices is not None:
+            from calib_core.anatomy.mesh import SurfaceIndex, mesh_from_arrays
+
+            # The mesh and the points in the same frame: the points back into the model's.
+            index = SurfaceIndex(mesh_from_arrays(np.asarray(vertices, dtype=float), mesh_f))
+            dist = index.closest(place_points(np.linalg.inv(T), surf))[1]
+        if dist is not None:
+            surf_colors = graded_colors(dist, green, red)
+
+    targets_in = payload.get("targets") or {}
+    rms_of = payload.get("predicted_tre_mm") or {}
+    rows = []
+    for name, t in targets_in.items():
+        centre = np.asarray(t["point_camera"], dtype=float) if isinstance(t, dict) and "point_camera" in t else None
+        if centre is None:  # a bare model-frame point
+            centre = place_points(T, np.asarray(t["point_model"] if isinstance(t, dict) else t, dtype=float)[None])[0]
+        rms = float(t.get("rms_mm", rms_of.get(name, np.nan)) if isinstance(t, dict) else rms_of.get(name, np.nan))
+        if centre.shape != (3,) or not np.isfinite(centre).all() or not np.isfinite(rms):
+            raise ValueError(f"target {name}: expected a finite point and RMS TRE")
+        rows.append((str(name), centre, rms))
+    scale = tre_scale([r for _, _, r in rows])
+    targets = [TargetDrawing(name, c, r, r * scale) for name, c, r in rows]
+
+    checks = payload.get("check_points") or []
+    k = len(checks)
+    check_names = [str(c.get("name") or f"C{i + 1}") for i, c in enumerate(checks)]
+    cm = _points([c["measured_camera"] for c in checks], "check_points measured") if k else np.zeros((0, 3))
+    cp = _points([c["predicted_camera"] for c in checks], "check_points predicted") if k else np.zeros((0, 3))
+    ce = np.linalg.norm(cp - cm, axis=1)
+    return RegistrationDrawing(
+        T_camera_model=T,
+        mesh_vertices=mesh_v,
+        mesh_faces=mesh_f,
+        fiducials_predicted=predicted,
+        fiducials_measured=Y,
+        fiducial_names=names,
+        fiducial_errors_mm=errors,
+        excluded=excluded,
+        fiducial_colors=fid_colors,
+        surface_points=surf,
+        surface_distances_mm=dist,
+        surface_colors=surf_colors,
+        targets=targets,
+        tre_scale=scale,
+        check_names=check_names,
+        check_measured=cm,
+        check_predicted=cp,
+        check_errors_mm=ce,
+        check_colors=graded_colors(ce, green, red),
+        thresholds_mm=(green, red),
+    )
+
+
+def registration_view(d: RegistrationDrawing, fov_rad: float, up: Array) -> tuple[Array, Array]:
+    """A camera ``(position, look_at)`` (3,) each, scene units, that frames the registration's bone
+    (its mesh, else its fiducials and surface points)."""
+    parts = [d.fiducials_measured, d.fiducials_predicted]
+    if d.mesh_vertices is not None:
+        parts.append(d.mesh_vertices)
+    if d.surface_points is not None:
+        parts.append(d.surface_points)
+    pts = np.vstack(parts) * MM
+    return initial_view(pts, up, fov_rad, min_radius=0.02)

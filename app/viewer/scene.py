@@ -10,6 +10,9 @@ camera controls assume, so the robot's millimetres are scaled by :data:`~.geomet
     /camera/regions/<i>               the supervisor's forbidden regions, translucent
     /camera/tool, /camera/clearance   the tracked tool tip; a line and label to the nearest region (risk colour)
     /camera/selection/...             a selected pose: measured and predicted corners, residual vectors
+    /camera/registration/...          a registration of the patient's anatomy: the bone mesh placed at
+                                      T_camera_model, measured and mapped model fiducials with their
+                                      residuals, surface points by distance, predicted-TRE spheres, check points
     /camera/mode_label, mode_lamp     the supervisor's mode (also at the top of the GUI panel)
 
 Nodes are created once (their handles in :class:`SceneHandles`); a loop (:attr:`Viewer.RATE_HZ`)
@@ -40,14 +43,19 @@ import numpy as np
 from app.supervisor.regions import Region, nearest_region
 
 from .geometry import (
+    BONE_COLOR,
     MM,
     MODE_COLORS,
     NO_RISK_COLOR,
+    TRE_COLOR,
+    RegistrationDrawing,
     arm_points,
     initial_view,
     mode_html,
     polyline_segments,
     region_drawing,
+    registration_drawing,
+    registration_view,
     residual_colors,
     residual_segments,
     residual_stats,
@@ -143,6 +151,8 @@ class Viewer:
         self._region_handles: list = []
         self._selection: tuple[str, Array, Array] | None = None
         self._selection_handles: dict[str, Any] = {}
+        self._registration: tuple[str, RegistrationDrawing] | None = None
+        self._registration_handles: dict[str, Any] = {}
         with self.server.atomic():
             self._build_scene()
             self._build_gui()
@@ -262,6 +272,7 @@ class Viewer:
         cam0 = self.server.initial_camera
         position, look_at = initial_view(seen, up, cam0.fov)
         cam0.position, cam0.look_at = position, look_at
+        self._up, self._robot_view = up, (position, look_at)  # a registration's view, and back
 
     def _build_gui(self) -> None:
         gui = self.server.gui
@@ -279,9 +290,29 @@ class Viewer:
             )
             self.gui_legend = gui.add_markdown(self._legend())
 
+        with gui.add_folder("Registration", order=3):
+            self.gui_registration = gui.add_markdown("No registration shown.")
+            self.gui_reg_magnification = gui.add_dropdown(
+                "Fiducial residual ×",
+                MAGNIFICATIONS,
+                initial_value="30",
+                hint="Fiducial and check-point residual vectors drawn this many times longer",
+            )
+            self.gui_reg_view = gui.add_button("View the bone", hint="Frame the registered bone")
+
         @self.gui_magnification.on_update
         def _(_event) -> None:
             self._redraw_residuals()
+
+        @self.gui_reg_magnification.on_update
+        def _(_event) -> None:
+            self._redraw_registration_residuals()
+
+        @self.gui_reg_view.on_click
+        def _(_event) -> None:
+            reg = self._registration
+            if reg is not None:
+                self._look(*registration_view(reg[1], self.server.initial_camera.fov, self._up), initial=False)
 
         @self.gui_color_max.on_update
         def _(_event) -> None:
@@ -368,6 +399,179 @@ class Viewer:
             if handle is None:
                 return
             handle.points, handle.colors = self._residual_geometry()
+
+    # ------------------------------------------------------------------------- registration
+    @property
+    def registration(self) -> str | None:
+        """The label of the registration shown, or None."""
+        reg = self._registration
+        return None if reg is None else reg[0]
+
+    @property
+    def drawn_registration(self) -> RegistrationDrawing | None:
+        """What is drawn of the registration shown (camera frame, mm), or None."""
+        reg = self._registration
+        return None if reg is None else reg[1]
+
+    def show_registration(
+        self, payload: dict, vertices: Array | None = None, faces: Array | None = None, *, label: str | None = None
+    ) -> None:
+        """Show a registration (``payload``: ``POST /registrations``' answer, see
+        :func:`~.geometry.registration_drawing`) with its bone mesh (``vertices`` (V, 3) mm,
+        ``faces`` (F, 3), model frame; None: no mesh) in the camera frame, replacing any earlier
+        one, and turn the browsers' cameras to it. Raises ValueError (nothing changed) for a
+        payload it cannot draw."""
+        d = registration_drawing(payload, vertices, faces)  # raises here, before anything is removed
+        if label is None:
+            label = f"registration {payload.get('id', '?')} ({payload.get('state', 'unsaved')})"
+        sc = self.server.scene
+        f32 = lambda a: (np.asarray(a) * MM).astype(np.float32)  # noqa: E731 - mm to scene metres
+        with self._lock, self.server.atomic():
+            self._remove_registration_nodes()
+            self._registration = (str(label), d)
+            h: dict[str, Any] = {}
+            if d.mesh_vertices is not None:
+                # Translucent: the fiducials (bone screws) sit on the surface, half of them behind it.
+                h["bone"] = sc.add_mesh_simple(
+                    "/camera/registration/bone",
+                    f32(d.mesh_vertices),
+                    d.mesh_faces,
+                    color=BONE_COLOR,
+                    opacity=0.55,
+                    side="double",
+                )
+            h["measured"] = sc.add_point_cloud(
+                "/camera/registration/measured",
+                f32(d.fiducials_measured),
+                d.fiducial_colors,
+                point_size=0.004,
+                point_shape="circle",
+                precision="float32",
+            )
+            h["predicted"] = sc.add_point_cloud(
+                "/camera/registration/predicted",
+                f32(d.fiducials_predicted),
+                (200, 0, 200),
+                point_size=0.003,
+                point_shape="diamond",
+                precision="float32",
+            )
+            segs, colors = self._registration_residual_geometry(d)
+            h["residuals"] = sc.add_line_segments("/camera/registration/residuals", segs, colors, thickness=0.0015)
+            for i, name in enumerate(d.fiducial_names):
+                err = d.fiducial_errors_mm[i]
+                text = f"{name} excluded, {err:.2f} mm" if d.excluded[i] else f"{name} {err:.2f} mm"
+                h[f"fiducial_label/{i}"] = sc.add_label(
+                    f"/camera/registration/fiducial_labels/{i}",
+                    text,
+                    position=d.fiducials_measured[i] * MM,
+                    font_screen_scale=0.7,
+                    anchor="bottom-left",
+                )
+            if d.surface_points is not None:
+                h["surface"] = sc.add_point_cloud(
+                    "/camera/registration/surface",
+                    f32(d.surface_points),
+                    d.surface_colors if d.surface_colors is not None else (0, 140, 255),
+                    point_size=0.002,
+                    point_shape="circle",
+                    precision="float32",
+                )
+            for i, t in enumerate(d.targets):
+                h[f"target/{i}"] = sc.add_icosphere(
+                    f"/camera/registration/targets/{i}",
+                    radius=t.radius_mm * MM,
+                    color=TRE_COLOR,
+                    opacity=0.45,
+                    subdivisions=3,
+                    position=t.centre * MM,
+                )
+                scale = f" (sphere ×{d.tre_scale})" if d.tre_scale != 1 else ""
+                h[f"target_label/{i}"] = sc.add_label(
+                    f"/camera/registration/target_labels/{i}",
+                    f"{t.name}: TRE {t.rms_mm:.2f} mm{scale}",
+                    position=t.centre * MM,
+                    font_screen_scale=0.8,
+                    anchor="top-left",
+                )
+            if len(d.check_measured):
+                h["check_measured"] = sc.add_point_cloud(
+                    "/camera/registration/check_measured",
+                    f32(d.check_measured),
+                    d.check_colors,
+                    point_size=0.004,
+                    point_shape="square",
+                    precision="float32",
+                )
+                h["check_predicted"] = sc.add_point_cloud(
+                    "/camera/registration/check_predicted",
+                    f32(d.check_predicted),
+                    (200, 0, 200),
+                    point_size=0.003,
+                    point_shape="diamond",
+                    precision="float32",
+                )
+                csegs, ccolors = self._check_geometry(d)
+                h["check_lines"] = sc.add_line_segments(
+                    "/camera/registration/check_lines", csegs, ccolors, thickness=0.0015
+                )
+                for i, name in enumerate(d.check_names):
+                    h[f"check_label/{i}"] = sc.add_label(
+                        f"/camera/registration/check_labels/{i}",
+                        f"{name} check {d.check_errors_mm[i]:.2f} mm",
+                        position=d.check_measured[i] * MM,
+                        font_screen_scale=0.7,
+                        anchor="bottom-right",
+                    )
+            self._registration_handles = h
+            self.gui_registration.content = registration_markdown(str(label), payload, d)
+            self._look(*registration_view(d, self.server.initial_camera.fov, self._up), initial=True)
+
+    def clear_registration(self) -> None:
+        """Remove the registration from the scene; new browsers open on the robot again."""
+        with self._lock, self.server.atomic():
+            self._remove_registration_nodes()
+            self._registration = None
+            self.gui_registration.content = "No registration shown."
+            cam0 = self.server.initial_camera
+            cam0.position, cam0.look_at = self._robot_view
+
+    def _remove_registration_nodes(self) -> None:
+        for handle in self._registration_handles.values():
+            handle.remove()
+        self._registration_handles = {}
+
+    def _look(self, position: Array, look_at: Array, *, initial: bool) -> None:
+        """Turn every connected browser's camera (and, if ``initial``, that of browsers to come) to
+        look at ``look_at`` from ``position`` (scene units)."""
+        cams = [c.camera for c in self.server.get_clients().values()]
+        if initial:
+            cams.append(self.server.initial_camera)
+        for cam in cams:
+            cam.position = position
+            cam.look_at = look_at
+
+    def _registration_residual_geometry(self, d: RegistrationDrawing) -> tuple[Array, Array]:
+        """Fiducial residual segments ``(N, 2, 3)`` m (measured → mapped model fiducial, magnified)
+        and their colours ``(N, 2, 3)`` uint8."""
+        k = float(self.gui_reg_magnification.value)
+        segs = residual_segments(d.fiducials_measured, d.fiducials_predicted, k) * MM
+        return segs.astype(np.float32), np.repeat(d.fiducial_colors[:, None, :], 2, axis=1)
+
+    def _check_geometry(self, d: RegistrationDrawing) -> tuple[Array, Array]:
+        k = float(self.gui_reg_magnification.value)
+        segs = residual_segments(d.check_measured, d.check_predicted, k) * MM
+        return segs.astype(np.float32), np.repeat(d.check_colors[:, None, :], 2, axis=1)
+
+    def _redraw_registration_residuals(self) -> None:
+        with self._lock, self.server.atomic():
+            reg = self._registration
+            if reg is None:
+                return
+            h = self._registration_handles
+            h["residuals"].points, h["residuals"].colors = self._registration_residual_geometry(reg[1])
+            if "check_lines" in h:
+                h["check_lines"].points, h["check_lines"].colors = self._check_geometry(reg[1])
 
     # ------------------------------------------------------------------------------- frames
     def _changed(self, part: str, key: str, *values) -> bool:
@@ -580,6 +784,30 @@ class Viewer:
 def _md_escape(text: str) -> str:
     """User text (pose labels, region names) shown literally inside a line of the panel's markdown."""
     return html.escape("".join("\\" + c if c in "\\`*_[]|~" else c for c in text))
+
+
+def registration_markdown(label: str, payload: dict, d: RegistrationDrawing) -> str:
+    """The panel's lines about the registration shown: FRE, FLE, surface, TRE, check points, legend."""
+
+    def mm(v) -> str:
+        return "—" if v is None else f"{float(v):.2f} mm"
+
+    n, n_ex = len(d.excluded), int(d.excluded.sum())
+    lines = [
+        f"**{_md_escape(label)}** ({_md_escape(str(payload.get('method', '')))}): FRE {mm(payload.get('fre_mm'))} "
+        f"over {n - n_ex} fiducials" + (f" ({n_ex} excluded)" if n_ex else "") + f", FLE {mm(payload.get('fle_mm'))}",
+    ]
+    surface = payload.get("surface")
+    if surface:
+        lines.append(f"Surface: RMS {mm(surface.get('rms_mm'))}, max {mm(surface.get('max_mm'))}")
+    if d.targets:
+        tre = ", ".join(f"{_md_escape(t.name)} {t.rms_mm:.2f} mm" for t in d.targets)
+        lines.append(f"Predicted TRE: {tre} (spheres ×{d.tre_scale})")
+    if len(d.check_errors_mm):
+        lines.append(f"Check points: {', '.join(f'{e:.2f}' for e in d.check_errors_mm)} mm")
+    green, red = d.thresholds_mm
+    lines.append(f"Colour: green < {green:.2f} mm → amber → red > {red:.2f} mm; grey: excluded")
+    return "  \n".join(lines)
 
 
 def _same(a, b) -> bool:

@@ -306,3 +306,57 @@ def test_a_failing_part_is_logged_once_and_the_loop_carries_on(clean, caplog):
     errors = viewer.errors
     wait_frames(viewer, 5)
     assert viewer.errors == errors, "recovered once the regions can be drawn"
+
+
+def test_show_registration_draws_the_bone_and_its_errors_and_clear_removes_them(clean):
+    """A registration of the simulated patient (the real core): the placed bone, residuals, TRE
+    spheres and check points are in the scene, in metres; a payload it cannot draw changes nothing."""
+    from calib_core.anatomy.phantom import Patient, bone_mesh
+
+    from .test_registration_geometry import _homogeneous, _payload
+
+    viewer = clean.viewer
+    patient = Patient(mesh=bone_mesh(rings=20, segments=21, max_edge_mm=None))
+    p = _payload(patient, excluded=(1,), fle_mm=0.3, surface=30)
+    V, F = np.asarray(patient.mesh.vertices), np.asarray(patient.mesh.faces)
+    try:
+        viewer.show_registration(p, V, F)
+        assert viewer.registration == "registration 1 (proposed)"
+        d = viewer.drawn_registration
+        T = np.asarray(p["T_camera_model"])
+        bone = clean.node("/camera/registration/bone")
+        np.testing.assert_allclose(bone.vertices / MM, _homogeneous(T, V), atol=FLOAT32_MM)
+        measured = clean.node("/camera/registration/measured")
+        np.testing.assert_allclose(measured.points / MM, p["fiducials"]["measured"], atol=FLOAT32_MM)
+        res = clean.node("/camera/registration/residuals")
+        k = float(viewer.gui_reg_magnification.value)
+        np.testing.assert_allclose(
+            (res.points[:, 1] - res.points[:, 0]) / MM, k * (d.fiducials_predicted - d.fiducials_measured), atol=0.05
+        )
+        np.testing.assert_array_equal(res.colors[:, 0], d.fiducial_colors)
+        assert "excluded" in clean.node("/camera/registration/fiducial_labels/1").text
+        for i, t in enumerate(d.targets):
+            sphere = clean.node(f"/camera/registration/targets/{i}")
+            assert sphere.radius == pytest.approx(t.radius_mm * MM)
+            assert f"TRE {t.rms_mm:.2f} mm" in clean.node(f"/camera/registration/target_labels/{i}").text
+        assert clean.node("/camera/registration/surface").points.shape == (30, 3)
+        assert clean.node("/camera/registration/check_lines").points.shape == (2, 2, 3)
+        assert f"FRE {p['fre_mm']:.2f} mm over 5 fiducials (1 excluded)" in viewer.gui_registration.content
+        # New browsers open on the bone.
+        look = np.asarray(viewer.server.initial_camera.look_at) / MM
+        assert np.linalg.norm(look - _homogeneous(T, V).mean(axis=0)) < 100.0
+
+        viewer.gui_reg_magnification.value = "1"  # the panel redraws the residuals in place
+        np.testing.assert_allclose(
+            (res.points[:, 1] - res.points[:, 0]) / MM, d.fiducials_predicted - d.fiducials_measured, atol=FLOAT32_MM
+        )
+        bad = dict(p, T_camera_model=(2 * np.eye(4)).tolist())
+        with pytest.raises(ValueError, match="rigid"):
+            viewer.show_registration(bad, V, F)
+        assert viewer.registration == "registration 1 (proposed)"
+        assert clean.node("/camera/registration/bone") is not None
+    finally:
+        viewer.clear_registration()
+    assert viewer.registration is None
+    assert clean.node("/camera/registration/bone") is None and clean.node("/camera/registration/measured") is None
+    assert "No registration shown" in viewer.gui_registration.content
