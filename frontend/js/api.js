@@ -16,10 +16,18 @@ function detailOf(data, status) {
   return d || JSON.stringify(data);
 }
 
-export async function api(path, { method = "GET", body, raw = false } = {}) {
+// ``bytes`` (an ArrayBuffer or Blob) is sent as the raw body (application/octet-stream), e.g. a mesh file.
+export async function api(path, { method = "GET", body, bytes, raw = false } = {}) {
   const headers = { Authorization: "Bearer " + S.token };
-  if (body !== undefined) headers["Content-Type"] = "application/json";
-  const r = await fetch("/api/v1" + path, { method, headers, body: body === undefined ? undefined : JSON.stringify(body) });
+  let payload;
+  if (bytes !== undefined) {
+    headers["Content-Type"] = "application/octet-stream";
+    payload = bytes;
+  } else if (body !== undefined) {
+    headers["Content-Type"] = "application/json";
+    payload = JSON.stringify(body);
+  }
+  const r = await fetch("/api/v1" + path, { method, headers, body: payload });
   if (raw) {
     if (!r.ok) throw new ApiError(r.status, detailOf(await r.json().catch(() => null), r.status));
     return r;

@@ -1,6 +1,7 @@
 // Which controls are enabled, from the role (data-may), the mode and what runs now, and the
 // stepper's done/current marks. Every feature calls updateControls() after it changes the state.
 import { $, $$ } from "./dom.js";
+import { updateRegistrationControls } from "./registration.js";
 import { S, may, whoMay } from "./state.js";
 
 export function updateControls() {
@@ -50,6 +51,7 @@ export function updateControls() {
   $("#export-measurements").disabled = !hasSession || poses === 0;
   $("#export-result").disabled = !S.result;
   updateStepper();
+  updateRegistrationControls(); // the registration step's own conditions, after the role's
 }
 
 function isInForce() {

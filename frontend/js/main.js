@@ -8,6 +8,7 @@ import { $ } from "./dom.js";
 import { connectEvents } from "./events.js";
 import { wireInspection } from "./inspection.js";
 import { previewLoop } from "./preview.js";
+import { wireRegistration } from "./registration.js";
 import { wireReview } from "./review.js";
 import { loadSessions, wireSessions } from "./sessions.js";
 import { drawConvergence, wireSolve } from "./solve.js";
@@ -58,6 +59,7 @@ function wire() {
   wireReview();
   wireActivate();
   wireInspection();
+  wireRegistration();
 }
 
 wire();

@@ -1,8 +1,9 @@
-// The tabs (calibration, inspection, 3D scene, audit): which body shows, the viewer's iframes
+// The tabs (calibration, registration, inspection, 3D scene, audit): which body shows, the viewer's iframes
 // loaded on first show, and what each tab refreshes when it is opened.
 import { loadAudit } from "./audit.js";
 import { refreshPoses } from "./capture.js";
 import { $, $$ } from "./dom.js";
+import { refreshRegistration } from "./registration.js";
 import { S } from "./state.js";
 
 export function showTab(name) {
@@ -12,10 +13,12 @@ export function showTab(name) {
   const url = S.viewerPort != null ? `${location.protocol}//${location.hostname}:${S.viewerPort}/` : null;
   // The viewer's WebGL page loads when its tab is first shown, not with the dashboard.
   if (name === "inspection" && url && !$("#viewer-inspect").src) $("#viewer-inspect").src = url;
+  if (name === "registration" && url && !$("#viewer-registration").src) $("#viewer-registration").src = url;
   if (name === "scene" && url && !$("#viewer-full").src) $("#viewer-full").src = url;
   if (url) $("#viewer-link").href = url;
   if (name === "inspection") refreshPoses();
   if (name === "audit") loadAudit();
+  if (name === "registration") refreshRegistration();
 }
 
 export function wireTabs() {
