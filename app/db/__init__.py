@@ -2,16 +2,29 @@
 such as PostgreSQL) and Alembic migrations."""
 
 from .engine import Database, open_database
-from .models import ApiToken, AuditEntry, Base, InForce, PoseRow, RegionRow, ResultRow, SessionRow
+from .models import (
+    ApiToken,
+    AuditEntry,
+    Base,
+    BoneModelRow,
+    InForce,
+    PoseRow,
+    RegionRow,
+    RegistrationRow,
+    ResultRow,
+    SessionRow,
+)
 
 __all__ = [
     "ApiToken",
     "AuditEntry",
     "Base",
+    "BoneModelRow",
     "Database",
     "InForce",
     "PoseRow",
     "RegionRow",
+    "RegistrationRow",
     "ResultRow",
     "SessionRow",
     "open_database",

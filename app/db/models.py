@@ -7,7 +7,18 @@ from __future__ import annotations
 from datetime import UTC, datetime
 from typing import ClassVar
 
-from sqlalchemy import JSON, Boolean, DateTime, ForeignKey, Integer, String, TypeDecorator, UniqueConstraint
+from sqlalchemy import (
+    JSON,
+    Boolean,
+    DateTime,
+    Float,
+    ForeignKey,
+    Integer,
+    LargeBinary,
+    String,
+    TypeDecorator,
+    UniqueConstraint,
+)
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 
@@ -103,8 +114,9 @@ class InForce(Base):
 
 
 class RegionRow(Base):
-    """A forbidden region as stored: its kind and params (mm, camera frame), from which
-    :func:`app.supervisor.regions.region_from_params` makes the shape the supervisor checks."""
+    """A forbidden region as stored: its kind and params (mm, in its ``frame``: "camera", or
+    "model" for a region of the bone model's (CT) frame, placed by the registration in force),
+    from which :func:`app.supervisor.regions.region_from_params` makes the shape the supervisor checks."""
 
     __tablename__ = "regions"
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
@@ -114,6 +126,45 @@ class RegionRow(Base):
     params: Mapped[dict] = mapped_column(JSON)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     created_by: Mapped[str] = mapped_column(String(64))
+    frame: Mapped[str] = mapped_column(String(16), default="camera", server_default="camera")
+
+
+class BoneModelRow(Base):
+    """A bone model (the CT's segmented surface, model frame, mm), stored losslessly: ``mesh`` is
+    an ``.npz`` of float64 ``vertices`` (V, 3) and int64 ``faces`` (F, 3)."""
+
+    __tablename__ = "bone_models"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    robot_id: Mapped[str] = mapped_column(String(64), index=True)
+    name: Mapped[str] = mapped_column(String(255))
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    operator: Mapped[str] = mapped_column(String(64))
+    n_vertices: Mapped[int] = mapped_column(Integer)
+    n_faces: Mapped[int] = mapped_column(Integer)
+    bounds: Mapped[list] = mapped_column(JSON)  # [[x, y, z] min, [x, y, z] max], mm
+    mesh: Mapped[bytes] = mapped_column(LargeBinary)
+
+
+class RegistrationRow(Base):
+    """A registration of the patient's anatomy (contract §9): its inputs and the answer as given,
+    and its state: ``proposed`` → ``accepted`` (in force; at most one per robot) → ``superseded``
+    by the next accepted one, or ``rejected``."""
+
+    __tablename__ = "registrations"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    robot_id: Mapped[str] = mapped_column(String(64), index=True)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    operator: Mapped[str] = mapped_column(String(64))
+    state: Mapped[str] = mapped_column(String(16), default="proposed")
+    decided_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    decided_by: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    model_id: Mapped[int | None] = mapped_column(ForeignKey("bone_models.id"), nullable=True)
+    method: Mapped[str] = mapped_column(String(32))
+    n_fiducials: Mapped[int] = mapped_column(Integer)  # all given, the excluded ones included
+    fre_mm: Mapped[float] = mapped_column(Float)
+    fle_mm: Mapped[float] = mapped_column(Float)
+    check_rms_mm: Mapped[float | None] = mapped_column(Float, nullable=True)
+    answer: Mapped[dict] = mapped_column(JSON)  # the 201 body, its "inputs" included (re-fit, audit)
 
 
 class AuditEntry(Base):
