@@ -8,7 +8,15 @@
 
 from .audit import AuditLog, verify
 from .regions import Box, Capsule, Margins, Mesh, Sphere, clearance, clip_motion
-from .supervisor import CalibrationInForce, Change, Outcome, PoseAgeBudget, Supervisor, SupervisorConfig
+from .supervisor import (
+    CalibrationInForce,
+    Change,
+    Outcome,
+    PoseAgeBudget,
+    RegistrationInForce,
+    Supervisor,
+    SupervisorConfig,
+)
 from .table import TABLE, Event, Mode, table_dot, table_json
 
 __all__ = [
@@ -24,6 +32,7 @@ __all__ = [
     "Mode",
     "Outcome",
     "PoseAgeBudget",
+    "RegistrationInForce",
     "Sphere",
     "Supervisor",
     "SupervisorConfig",

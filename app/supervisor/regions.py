@@ -1,5 +1,8 @@
 """Forbidden regions in the camera (global) frame: their geometry, risk and active constraints.
 
+A region given in the bone model's (CT) frame is placed in the camera frame by the registration
+in force: every shape's ``transformed(T_camera_model)`` (a rigid motion: distances are kept).
+
 This module owns every region's geometry; the supervisor, the service (stored regions) and the 3D
 viewer call it. Signed distance: negative inside a region, positive outside, in mm. Shapes:
 spheres, oriented boxes, capsules (swept spheres along a segment) and closed triangle meshes
@@ -28,6 +31,12 @@ def _unit_or(v: Array, fallback: Array) -> Array:
     return v / n if n > 1e-12 else fallback
 
 
+def _point(T: ArrayLike, p: Array) -> Array:
+    """``T`` (4, 4) applied to the point ``p`` (3,)."""
+    T = np.asarray(T, float)
+    return T[:3, :3] @ np.asarray(p, float) + T[:3, 3]
+
+
 def perpendicular(v: Array) -> Array:
     """A unit vector perpendicular to ``v`` (3,)."""
     e = np.eye(3)[int(np.argmin(np.abs(v)))]
@@ -46,6 +55,10 @@ class Sphere:
     def nearest_point(self, p: ArrayLike) -> Array:
         """The surface point (3,) nearest ``p`` (3,), mm (at the centre: any, the +x one)."""
         return self.centre + self.radius * _unit_or(np.asarray(p, float) - self.centre, np.array([1.0, 0.0, 0.0]))
+
+    def transformed(self, T: ArrayLike) -> Sphere:
+        """The sphere moved rigidly by ``T`` (4, 4): e.g. ``T_camera_model`` from the model frame into the camera's."""
+        return Sphere(_point(T, self.centre), self.radius, self.name)
 
 
 @dataclass(frozen=True)
@@ -75,6 +88,10 @@ class Box:
             local[k] = h[k] if local[k] >= 0 else -h[k]
         return self.centre + R @ local
 
+    def transformed(self, T: ArrayLike) -> Box:
+        """The box moved rigidly by ``T`` (4, 4): centre and axes."""
+        return Box(_point(T, self.centre), self.half_extents, np.asarray(T, float)[:3, :3] @ self.rotation, self.name)
+
 
 @dataclass(frozen=True)
 class Capsule:
@@ -97,6 +114,10 @@ class Capsule:
         c = self._axis_point(p)
         return c + self.radius * _unit_or(p - c, perpendicular(_unit_or(self.b - self.a, np.eye(3)[2])))
 
+    def transformed(self, T: ArrayLike) -> Capsule:
+        """The capsule moved rigidly by ``T`` (4, 4)."""
+        return Capsule(_point(T, self.a), _point(T, self.b), self.radius, self.name)
+
 
 @dataclass(frozen=True)
 class Mesh:
@@ -117,6 +138,11 @@ class Mesh:
         p = np.asarray(p, float)
         pts = closest_points_on_triangles(p, self._tri)
         return pts[int(np.argmin(np.sum((pts - p) ** 2, axis=1)))]
+
+    def transformed(self, T: ArrayLike) -> Mesh:
+        """The mesh moved rigidly by ``T`` (4, 4) (a rotation keeps the faces' orientation)."""
+        T = np.asarray(T, float)
+        return Mesh(self.vertices @ T[:3, :3].T + T[:3, 3], self.faces, self.name)
 
     def unsigned_distance(self, p: Array) -> float:
         return float(np.sqrt(np.sum((closest_points_on_triangles(p, self._tri) - p) ** 2, axis=1).min()))

@@ -110,6 +110,14 @@ class CalibrationInForce:
     id: str = ""
 
 
+@dataclass(frozen=True)
+class RegistrationInForce:
+    """The registration of the patient's anatomy in force: it places the model-frame regions."""
+
+    T_camera_model: np.ndarray  # (4, 4): model (CT) frame → camera frame, mm
+    id: str = ""
+
+
 @dataclass
 class Alarm:
     """An alarm kind, coalesced: raised again while unacknowledged, it counts and moves to the end."""
@@ -185,7 +193,11 @@ class Supervisor:
         self._joints: tuple[np.ndarray, np.ndarray] | None = None  # q_serial, q_parallel
         self._handles: tuple[bool, float] | None = None  # engaged, last heartbeat time
         self._calibration: CalibrationInForce | None = None
-        self._regions: list[Region] = list(regions or [])
+        self._camera_regions: list[Region] = list(regions or [])
+        self._model_regions: list[Region] = []  # model (CT) frame: placed by the registration in force
+        self._registration: RegistrationInForce | None = None
+        self._regions: list[Region] = list(self._camera_regions)  # in force: camera + placed model regions
+        self._unplaced: tuple[str, ...] = ()  # model-frame regions that cannot be placed (no registration)
         self._last_guards: dict = {}
         self._tracking_ok: bool | None = None  # the tracking edge last reported (None: none yet)
         self._frames_since_stale = 0  # valid poses observed since tracking went stale
@@ -228,13 +240,57 @@ class Supervisor:
 
     @property
     def regions(self) -> list[Region]:
-        """The forbidden regions in force (``set_regions`` replaces the list whole, never edits it)."""
+        """The forbidden regions in force, in the camera frame: the camera-frame ones and the
+        model-frame ones placed by the registration in force (replaced whole, never edited)."""
         return self._regions
 
-    def set_regions(self, regions: list[Region]) -> None:
+    @property
+    def unplaced_regions(self) -> tuple[str, ...]:
+        """Names of the model-frame regions that cannot be placed (no registration in force):
+        while there is one, the clearance is unknown and ``active`` is refused or left."""
+        return self._unplaced
+
+    @property
+    def registration(self) -> RegistrationInForce | None:
+        return self._registration
+
+    def set_regions(self, regions: list[Region], model_regions: list[Region] = ()) -> None:
+        """The forbidden regions: ``regions`` in the camera frame, ``model_regions`` in the bone
+        model's frame (placed by the registration in force, or unplaceable without one)."""
         with self._lock:
-            self._regions = list(regions)
+            self._camera_regions, self._model_regions = list(regions), list(model_regions)
+            self._place_regions()
             self._version += 1
+
+    def _place_regions(self) -> None:
+        """The regions in force from the camera-frame and model-frame ones (lock held)."""
+        reg = self._registration
+        if reg is None:
+            placed, self._unplaced = [], tuple(r.name for r in self._model_regions)
+        else:
+            placed, self._unplaced = [r.transformed(reg.T_camera_model) for r in self._model_regions], ()
+        self._regions = self._camera_regions + placed
+
+    def set_registration(self, registration: RegistrationInForce | None, *, actor: str = "system") -> Outcome:
+        """Put a registration of the anatomy in force (None withdraws it: the active mode, if any,
+        is left, and model-frame regions become unplaceable). Audited as ``registration_accepted``
+        or ``registration_withdrawn``."""
+        if registration is not None:
+            T = np.asarray(registration.T_camera_model, dtype=float)
+            if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+                raise ValueError("T_camera_model must be a finite 4×4 transform")
+            registration = replace(registration, T_camera_model=T)
+        with self._lock:
+            previous = self._registration
+            self._registration = registration
+            self._place_regions()
+            self._version += 1
+        if registration is None:
+            what = "" if previous is None else f"registration {previous.id} "
+            return self.handle(Event.REGISTRATION_WITHDRAWN, actor=actor, reason=f"{what}withdrawn")
+        return self.handle(
+            Event.REGISTRATION_ACCEPTED, actor=actor, reason=f"registration {registration.id} in force"
+        )
 
     def set_calibration(self, calibration: CalibrationInForce | None, *, actor: str = "system") -> Outcome:
         """Put a calibration in force (None withdraws it: the active mode, if any, is left)."""
@@ -254,8 +310,16 @@ class Supervisor:
         return T[:3, :3] @ np.asarray(self.config.tool_offset_mm) + T[:3, 3]
 
     def clearance(self) -> Clearance | None:
+        """The tool's clearance from the regions in force, or None without a tracked tool. With a
+        model-frame region that cannot be placed it is unknown: distance NaN, risk "unknown",
+        speed limit 0, the nearest named as that region (it is never ignored)."""
         p = self.tool_position()
-        return None if p is None else clearance(self._regions, p, self.config.margins)
+        if p is None:
+            return None
+        unplaced = self._unplaced
+        if unplaced:
+            return Clearance(float("nan"), unplaced[0], "unknown", 0.0)
+        return clearance(self._regions, p, self.config.margins)
 
     def guard_values(self, *, entering: bool) -> dict:
         """Every guard of the table and the values behind it, now. ``entering``: use the enter margin."""
@@ -274,13 +338,14 @@ class Supervisor:
             and cal.error_mm <= cfg.max_calibration_error_mm
         )
         cl = self.clearance()
-        v["distance_mm"] = None if cl is None else cl.distance_mm
+        v["distance_mm"] = None if cl is None or np.isnan(cl.distance_mm) else cl.distance_mm
+        v["unplaced_regions"] = list(self._unplaced)
         v["nearest_region"] = None if cl is None else cl.nearest
         v["risk"] = None if cl is None else cl.risk
         v["speed_limit_mm_s"] = None if cl is None else cl.speed_limit_mm_s
         margin = cfg.margins.enter_mm if entering else cfg.margins.exit_mm
         v["clearance_margin_mm"] = margin
-        v["clear_of_regions"] = cl is not None and cl.distance_mm >= margin
+        v["clear_of_regions"] = cl is not None and not np.isnan(cl.distance_mm) and cl.distance_mm >= margin
         v["consistency_error_mm"] = self._consistency_error()
         v["camera_agrees_with_kinematics"] = (
             v["consistency_error_mm"] is not None and v["consistency_error_mm"] <= cfg.consistency_tolerance_mm

@@ -42,6 +42,8 @@ class Event(StrEnum):
     RISK_CHANGED = "risk_changed"
     CALIBRATION_ACTIVATED = "calibration_activated"
     CALIBRATION_INVALIDATED = "calibration_invalidated"
+    REGISTRATION_ACCEPTED = "registration_accepted"  # a registration of the anatomy put in force
+    REGISTRATION_WITHDRAWN = "registration_withdrawn"  # the one in force rejected: none in force
     CONSISTENCY_FAULT = "consistency_fault"  # camera and kinematics disagree
     ALARM_ACKNOWLEDGED = "alarm_acknowledged"
     RESET = "reset"
@@ -199,6 +201,17 @@ ROWS: dict[Event, dict[Mode, Rule]] = {
         A: _t(S, alarm="calibration_invalidated", reason=HOLD + "the calibration in force was invalidated"),
         T: _stay("the calibration in force was invalidated"),
         F: _stay("the calibration in force was invalidated"),
+    },
+    # The registration places the model-frame regions (and a model-frame task's path): a new one
+    # moves them, which the active guards re-check at the next tick; withdrawing it leaves
+    # ``active``, whose plan may depend on it.
+    E.REGISTRATION_ACCEPTED: {m: _stay("registration in force updated") for m in (S, C, A, T, F)},
+    E.REGISTRATION_WITHDRAWN: {
+        S: _stay("the registration in force was withdrawn"),
+        C: _stay("the registration in force was withdrawn"),
+        A: _t(S, alarm="registration_withdrawn", reason=HOLD + "the registration in force was withdrawn"),
+        T: _stay("the registration in force was withdrawn"),
+        F: _stay("the registration in force was withdrawn"),
     },
     E.CONSISTENCY_FAULT: {
         S: _stay("camera and kinematics disagree"),
