@@ -32,6 +32,8 @@ PERMISSIONS: dict[str, frozenset[str]] = {
     "acknowledge": frozenset({"technician", "surgeon", "admin"}),
     "regions": frozenset({"surgeon", "admin"}),  # the forbidden regions are part of the surgical plan
     "view": frozenset(ROLES),  # what the shared 3D scene shows (the selected pose)
+    "register": frozenset({"surgeon", "admin"}),  # bone models, registrations of the anatomy and their decision
+    "sim_truth": frozenset({"admin"}),  # the simulator's ground truth (GET /sim/truth, --sim only)
 }
 
 

@@ -15,6 +15,7 @@ rather than pretend (see :func:`make_hardware`).
 
 from __future__ import annotations
 
+import functools
 import threading
 import time
 from collections.abc import Callable
@@ -216,12 +217,29 @@ class SimulatedHandles:
         return (self.engaged, self.clock()) if self.alive else None
 
 
+@functools.cache
+def simulated_patient():
+    """The simulator's patient: :class:`calib_core.anatomy.phantom.Patient` in its default pose
+    (a ~50 000-triangle bone ~800 mm before the camera, 6 fiducials, known ``T_camera_model``).
+    Built once per process, on first use (~1.5 s)."""
+    from calib_core.anatomy.phantom import Patient
+
+    return Patient()
+
+
 @dataclass
 class Hardware:
     robot: Robot
     camera: Camera
     handles: Handles
     simulated: bool
+    patient_factory: Callable[[], object] | None = None  # the simulated patient (its truth), built on demand
+
+    @property
+    def patient(self):
+        """The simulated patient (``calib_core.anatomy.phantom.Patient``, with its true
+        ``T_camera_model``), or None without the simulator."""
+        return None if self.patient_factory is None else self.patient_factory()
 
 
 def make_hardware(
@@ -244,4 +262,4 @@ def make_hardware(
         raise InputError("the robot description needs pattern rows and cols for the simulated camera")
     r = SimulatedRobot(robot, T_a, T_b)
     camera = SimulatedCamera(r, clock=clock, occluders=occluders)
-    return Hardware(r, camera, SimulatedHandles(clock=clock), simulated=True)
+    return Hardware(r, camera, SimulatedHandles(clock=clock), simulated=True, patient_factory=simulated_patient)

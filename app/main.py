@@ -2,7 +2,8 @@
 
 ``create_app(settings)`` builds everything a running service needs; the lifespan opens the
 database (migrating it), builds the runtime (hardware, the supervisor with its audit log resumed)
-and the services over it, restores the forbidden regions and the calibration in force, starts
+and the services over it, restores the forbidden regions, the registration of the anatomy and
+the calibration in force, starts
 the runtime (tracking, the supervisor's ticks) and the viser viewer, and stops them in reverse
 order. The robot always starts in ``standby``. Errors become HTTP answers here, once, from
 :data:`app.errors.ERROR_TABLE`.
@@ -34,8 +35,10 @@ from app.errors import ERROR_TABLE, STATUS_CODES, Unauthorized, http_error
 from app.events import EventHub
 from app.runtime import Runtime
 from app.services.audit import AuditStore
+from app.services.bone_models import BoneModelService
 from app.services.capture import CaptureService
 from app.services.regions import RegionService
+from app.services.registrations import RegistrationService
 from app.services.sessions import SessionService
 from app.settings import Settings
 
@@ -51,23 +54,24 @@ class BodyLimit:
     raising from inside the app's ``receive`` would reach FastAPI's body parser, which answers 400.
     """
 
-    def __init__(self, app, limit: int):
-        self.app, self.limit = app, limit
+    def __init__(self, app, limit: int, paths: dict[str, int] | None = None):
+        self.app, self.default, self.paths = app, limit, dict(paths or {})  # paths: exact path -> its limit
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
+        limit = self.paths.get(scope.get("path", ""), self.default)
         length = dict(scope.get("headers") or {}).get(b"content-length")
-        if length is not None and length.isdigit() and int(length) > self.limit:
-            return await self._too_large(send)
+        if length is not None and length.isdigit() and int(length) > limit:
+            return await self._too_large(send, limit)
         chunks, size = [], 0
         while True:
             message = await receive()
             if message["type"] != "http.request":  # the client went away
                 return
             size += len(message.get("body", b""))
-            if size > self.limit:
-                return await self._too_large(send)
+            if size > limit:
+                return await self._too_large(send, limit)
             chunks.append(message.get("body", b""))
             if not message.get("more_body", False):
                 break
@@ -82,8 +86,8 @@ class BodyLimit:
 
         await self.app(scope, replay, send)
 
-    async def _too_large(self, send):
-        detail = f"request body over the limit of {self.limit} bytes"
+    async def _too_large(self, send, limit: int):
+        detail = f"request body over the limit of {limit} bytes"
         body = json.dumps({"detail": detail, "code": STATUS_CODES[413]}).encode()
         headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
         await send({"type": "http.response.start", "status": 413, "headers": headers})
@@ -115,6 +119,13 @@ def create_app(settings: Settings | None = None, *, stop_requested: Callable[[],
         runtime = Runtime(settings, hub=hub, audit_store=audit)
         regions = RegionService(db, robot_id=settings.robot_id, supervisor=runtime.supervisor, hub=hub)
         regions.load()
+        models = BoneModelService(db, robot_id=settings.robot_id)
+        registrations = RegistrationService(
+            db, robot_id=settings.robot_id, models=models, supervisor=runtime.supervisor, hub=hub
+        )
+        registrations.restore()  # the registration in force places the model-frame regions again
+        app.state.models, app.state.registrations = models, registrations
+        runtime.models, runtime.registrations = models, registrations  # for the 3D viewer
         sessions = SessionService(db, robot_id=settings.robot_id, default_robot=runtime.robot_description)
         in_force = sessions.in_force()
         if in_force is not None:
@@ -196,7 +207,7 @@ def create_app(settings: Settings | None = None, *, stop_requested: Callable[[],
             allow_methods=["GET", "POST", "PATCH", "DELETE"],
             allow_headers=["Authorization", "Content-Type"],
         )
-    app.add_middleware(BodyLimit, limit=settings.max_upload_bytes)
+    app.add_middleware(BodyLimit, limit=settings.max_upload_bytes, paths={"/api/v1/models": settings.max_model_bytes})
     # The page at "/" and its assets under /static: a catch-all mount at "/" would answer every
     # path the API does not know — and a wrong method on an API path with the mount's 405.
     if (FRONTEND / "index.html").is_file():

@@ -39,6 +39,7 @@ class Settings(BaseSettings):
     stepped_speedup: float = Field(1.0, ge=1.0, le=20.0)
     cors_origins: list[str] = []
     max_upload_bytes: int = 16 * 1024 * 1024
+    max_model_bytes: int = 64 * 1024 * 1024  # a bone model's mesh file (POST /models)
     calibration_max_age_h: float = Field(12.0, gt=0)
     calibration_max_error_mm: float = Field(0.5, gt=0)  # mean |t_c − t_m| after calibration
 

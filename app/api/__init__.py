@@ -9,7 +9,20 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from .routes import audit, calibrations, capture, events, health, mode, regions, tracking, viewer
+from .routes import (
+    audit,
+    calibrations,
+    capture,
+    events,
+    health,
+    mode,
+    models,
+    regions,
+    registrations,
+    sim,
+    tracking,
+    viewer,
+)
 from .schemas import ErrorOut
 
 ERROR_DESCRIPTIONS = {
@@ -27,5 +40,8 @@ api_router = APIRouter(
 )
 for module in (health, mode, calibrations, capture, tracking, regions, audit, viewer, events):
     api_router.include_router(module.router)
+api_router.include_router(models.router)
+api_router.include_router(registrations.router)
+api_router.include_router(sim.router)
 
 __all__ = ["api_router"]

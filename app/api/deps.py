@@ -14,8 +14,10 @@ from app.errors import Forbidden, Unauthorized
 from app.events import EventHub
 from app.runtime import Runtime
 from app.services.audit import AuditStore
+from app.services.bone_models import BoneModelService
 from app.services.capture import CaptureService
 from app.services.regions import RegionService
+from app.services.registrations import RegistrationService
 from app.services.sessions import SessionService
 from app.settings import Settings
 from app.viewer import Viewer
@@ -65,6 +67,8 @@ CanReset = Annotated[Principal, Depends(require("reset"))]
 CanAcknowledge = Annotated[Principal, Depends(require("acknowledge"))]
 CanEditRegions = Annotated[Principal, Depends(require("regions"))]
 CanView = Annotated[Principal, Depends(require("view"))]
+CanRegister = Annotated[Principal, Depends(require("register"))]
+CanSeeSimTruth = Annotated[Principal, Depends(require("sim_truth"))]
 
 
 def _app_state(name: str):
@@ -82,6 +86,8 @@ RuntimeDep = Annotated[Runtime, Depends(_app_state("runtime"))]
 SessionsDep = Annotated[SessionService, Depends(_app_state("sessions"))]
 CaptureDep = Annotated[CaptureService, Depends(_app_state("capture"))]
 RegionsDep = Annotated[RegionService, Depends(_app_state("regions"))]
+ModelsDep = Annotated[BoneModelService, Depends(_app_state("models"))]
+RegistrationsDep = Annotated[RegistrationService, Depends(_app_state("registrations"))]
 AuditDep = Annotated[AuditStore, Depends(_app_state("audit"))]
 HubDep = Annotated[EventHub, Depends(_app_state("hub"))]
 SettingsDep = Annotated[Settings, Depends(_app_state("settings"))]

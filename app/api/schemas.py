@@ -146,34 +146,85 @@ class MeshParamsChecked(MeshParams):
 
 
 RegionName = Annotated[str, Field(min_length=1, max_length=128)]
+#: The frame of a region's params: the camera's, or the bone model's (CT), placed by the registration in force.
+RegionFrame = Literal["camera", "model"]
 
 
 class SphereRegion(Strict):
     name: RegionName
     kind: Literal["sphere"]
     params: SphereParams
+    frame: RegionFrame = "camera"
 
 
 class BoxRegion(Strict):
     name: RegionName
     kind: Literal["box"]
     params: BoxParams
+    frame: RegionFrame = "camera"
 
 
 class CapsuleRegion(Strict):
     name: RegionName
     kind: Literal["capsule"]
     params: CapsuleParams
+    frame: RegionFrame = "camera"
 
 
 class MeshRegion(Strict):
     name: RegionName
     kind: Literal["mesh"]
     params: MeshParamsChecked
+    frame: RegionFrame = "camera"
 
 
-#: A forbidden region (mm, camera frame); ``kind`` says which ``params`` it takes.
+#: A forbidden region (mm, in its ``frame``: camera by default); ``kind`` says which ``params`` it takes.
 RegionIn = Annotated[SphereRegion | BoxRegion | CapsuleRegion | MeshRegion, Field(discriminator="kind")]
+
+
+# ------------------------------------------------------------------ registration (contract §9)
+MAX_FIDUCIALS = 200
+MAX_SURFACE_POINTS = 5000
+MAX_CHECK_POINTS = 200
+MAX_TARGETS = 100
+Label = Annotated[str, Field(min_length=1, max_length=64)]
+Index = Annotated[int, Field(strict=True, ge=0, lt=2**62)]
+
+
+class InlineMeshIn(Strict):
+    """A bone mesh given inline: vertices V×3 (mm, model frame), faces F×3 vertex indices."""
+
+    vertices: Annotated[list[Vec3], Field(max_length=MAX_MESH_VERTICES)]
+    faces: Annotated[
+        list[Annotated[list[Annotated[int, Field(strict=True)]], Field(min_length=3, max_length=3)]],
+        Field(max_length=2 * MAX_MESH_VERTICES),
+    ]
+
+
+class CheckPointsIn(Strict):
+    """Touch-verification points, not used in the fit: model (K×3, model frame) and measured (K×3, camera)."""
+
+    model: Annotated[list[Vec3], Field(max_length=MAX_CHECK_POINTS)]
+    measured: Annotated[list[Vec3], Field(max_length=MAX_CHECK_POINTS)]
+    names: Annotated[list[Label], Field(max_length=MAX_CHECK_POINTS)] | None = None
+
+
+class RegistrationIn(Strict):
+    """``POST /registrations`` (contract §9): fiducials paired by index (model frame / camera
+    frame, mm), optionally weighted, refined on a bone surface, with targets and check points.
+    Counts and configurations are the core's to judge (its one-line refusals)."""
+
+    model_fiducials: Annotated[list[Vec3], Field(max_length=MAX_FIDUCIALS)]
+    measured_fiducials: Annotated[list[Vec3], Field(max_length=MAX_FIDUCIALS)]
+    fiducial_names: Annotated[list[Label], Field(max_length=MAX_FIDUCIALS)] | None = None
+    measured_covariances: Annotated[list[Mat3], Field(max_length=MAX_FIDUCIALS)] | None = None  # mm², camera
+    excluded: Annotated[list[Index], Field(max_length=MAX_FIDUCIALS)] | None = None  # left out of the fit
+    model_id: Index | None = None  # a stored bone model (POST /models)
+    mesh: InlineMeshIn | None = None  # or the mesh itself (stored as a bone model)
+    surface_points: Annotated[list[Vec3], Field(max_length=MAX_SURFACE_POINTS)] | None = None  # camera frame
+    targets: Annotated[dict[Label, Vec3], Field(max_length=MAX_TARGETS)] | None = None  # model frame
+    check_points: CheckPointsIn | None = None
+    fle_mm: Positive | None = None
 
 
 class ErrorOut(BaseModel):
@@ -489,5 +540,96 @@ class RegionOut(Out):
     id: int
     name: str
     kind: str
-    params: dict[str, Any]  # mm, camera frame (as created)
+    params: dict[str, Any]  # mm, in ``frame`` (as created)
     created_at: str
+    frame: str = "camera"  # "camera" or "model" (the bone model's CT frame)
+    placed: bool | None = None  # model-frame regions only: whether the registration in force places them
+
+
+# -------------------------------------------------------------------- registration (contract §9)
+class BoneModelOut(Out):
+    id: int
+    name: str
+    n_vertices: int
+    n_faces: int
+    bounds_mm: list[list[float]]  # [[x, y, z] min, [x, y, z] max], model frame
+    created_at: str
+    operator: str
+
+
+class MeshOut(Out):
+    vertices: list[list[float]]  # V×3 mm, model frame
+    faces: list[list[int]]  # F×3 vertex indices
+
+
+class CheckPointOut(Out):
+    name: str
+    error_mm: float  # |T·model − measured|
+    measured_camera: list[float]
+    predicted_camera: list[float]
+
+
+class FiducialsOut(Out):
+    model: list[list[float]]  # N×3, all given (excluded ones too), model frame
+    measured: list[list[float]]  # N×3, camera frame
+    names: list[str] | None
+
+
+class RegistrationOut(Out):
+    """A registration: the contract's result (§9, ``hybrid-registration-result/1``, main keys
+    typed, the rest as the core gives it) and what the service adds."""
+
+    model_config = ConfigDict(extra="allow")
+    id: int
+    state: Literal["proposed", "accepted", "superseded", "rejected"]
+    created_at: str
+    operator: str
+    decided_at: str | None
+    decided_by: str | None
+    model_id: int | None
+    format: str
+    method: str
+    T_camera_model: Matrix4
+    fre_mm: float
+    residuals_mm: list[float]  # per fitted fiducial (``fitted_indices``)
+    fle_mm: float
+    predicted_tre_mm: dict[str, float]
+    n_fiducials: int  # fitted
+    warnings: list[str]
+    excluded: list[int]
+    fitted_indices: list[int]
+    excluded_residuals_mm: dict[str, float]
+    check_points: list[CheckPointOut]
+    check_rms_mm: float | None
+    fiducials: FiducialsOut
+    surface_points: list[list[float]] | None = None
+    surface_distances_mm: list[float] | None = None
+    inputs: dict[str, Any]  # the request as given (an inline mesh replaced by its model_id)
+
+
+class RegistrationSummaryOut(Out):
+    id: int
+    state: str
+    created_at: str
+    operator: str
+    method: str
+    fre_mm: float
+    n_fiducials: int  # all given
+    check_rms_mm: float | None
+    model_id: int | None
+
+
+# -------------------------------------------------------------------------------- simulation
+class SimTruthOut(Out):
+    T_a: Matrix4
+    T_b: Matrix4
+    T_camera_model: Matrix4 | None  # the simulated patient
+    tool_tip_camera_mm: list[float]  # the true tool tip now
+
+
+class SimPatientOut(Out):
+    mesh_stl_url: str
+    fiducials_model: list[list[float]]
+    fiducial_names: list[str]
+    targets: dict[str, list[float]]
+    check_points_model: list[list[float]]

@@ -1,7 +1,10 @@
 """Forbidden regions as stored: created and deleted by the surgical plan, loaded into the supervisor.
 
 The geometry is :mod:`app.supervisor.regions`' (``region_from_params``); this module keeps the
-rows and hands the supervisor the whole list again after every change.
+rows and hands the supervisor the whole list again after every change. A region's ``frame`` is
+``"camera"`` (params in the camera frame) or ``"model"`` (the bone model's CT frame): the
+supervisor places a model-frame region with the registration in force, and without one the
+region cannot be placed and the clearance is unknown (``placed: false`` here).
 """
 
 from __future__ import annotations
@@ -18,8 +21,22 @@ MAX_REGIONS = 1000  # per robot: the supervisor checks every one each tick
 MAX_ID = 2**62  # SQLite integers are 64-bit: an id beyond cannot be stored, so it is simply unknown
 
 
-def region_json(r: RegionRow) -> dict:
-    return {"id": r.id, "name": r.name, "kind": r.kind, "params": r.params, "created_at": r.created_at.isoformat()}
+FRAMES = ("camera", "model")
+
+
+def region_json(r: RegionRow, *, placed: bool = False) -> dict:
+    """A region as answered; ``placed`` (model-frame regions only): whether a registration places it."""
+    out = {
+        "id": r.id,
+        "name": r.name,
+        "kind": r.kind,
+        "frame": r.frame,
+        "params": r.params,
+        "created_at": r.created_at.isoformat(),
+    }
+    if r.frame == "model":
+        out["placed"] = placed
+    return out
 
 
 class RegionService:
@@ -32,13 +49,18 @@ class RegionService:
         """Put the stored regions in force in the supervisor (on start and after every change)."""
         with self.db.session() as s:
             rows = s.scalars(select(RegionRow).where(RegionRow.robot_id == self.robot_id).order_by(RegionRow.id)).all()
-            shapes = [region_from_params(r.kind, r.params, name=r.name) for r in rows]
-        self.supervisor.set_regions(shapes)
+            camera = [region_from_params(r.kind, r.params, name=r.name) for r in rows if r.frame != "model"]
+            model = [region_from_params(r.kind, r.params, name=r.name) for r in rows if r.frame == "model"]
+        self.supervisor.set_regions(camera, model)
+
+    @property
+    def _placed(self) -> bool:
+        return self.supervisor.registration is not None
 
     def list(self) -> list[dict]:
         with self.db.session() as s:
             rows = s.scalars(select(RegionRow).where(RegionRow.robot_id == self.robot_id).order_by(RegionRow.id))
-            return [region_json(r) for r in rows]
+            return [region_json(r, placed=self._placed) for r in rows]
 
     def _row(self, s, region_id: int) -> RegionRow:
         row = s.get(RegionRow, region_id) if 0 <= region_id < MAX_ID else None
@@ -48,19 +70,22 @@ class RegionService:
 
     def get(self, region_id: int) -> dict:
         with self.db.session() as s:
-            return region_json(self._row(s, region_id))
+            return region_json(self._row(s, region_id), placed=self._placed)
 
-    def create(self, *, name: str, kind: str, params: dict, actor: str) -> dict:
-        """Store a region (its shape checked constructible first) and put it in force."""
+    def create(self, *, name: str, kind: str, params: dict, actor: str, frame: str = "camera") -> dict:
+        """Store a region (its shape checked constructible first) and put it in force; ``frame``
+        "model": placed by the registration in force (without one, the clearance is unknown)."""
+        if frame not in FRAMES:
+            raise ValueError(f"unknown region frame {frame!r}: one of {', '.join(FRAMES)}")
         region_from_params(kind, params, name=name)
         with self.db.session() as s:
             n = s.scalar(select(func.count()).where(RegionRow.robot_id == self.robot_id)) or 0
             if n >= MAX_REGIONS:
                 raise Conflict(f"at most {MAX_REGIONS} regions per robot")
-            row = RegionRow(robot_id=self.robot_id, name=name, kind=kind, params=params, created_by=actor)
+            row = RegionRow(robot_id=self.robot_id, name=name, kind=kind, params=params, created_by=actor, frame=frame)
             s.add(row)
             s.flush()
-            out = region_json(row)
+            out = region_json(row, placed=self._placed)
         self.load()
         self.hub.publish("regions", change="created", id=out["id"])
         return out

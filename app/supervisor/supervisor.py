@@ -288,9 +288,7 @@ class Supervisor:
         if registration is None:
             what = "" if previous is None else f"registration {previous.id} "
             return self.handle(Event.REGISTRATION_WITHDRAWN, actor=actor, reason=f"{what}withdrawn")
-        return self.handle(
-            Event.REGISTRATION_ACCEPTED, actor=actor, reason=f"registration {registration.id} in force"
-        )
+        return self.handle(Event.REGISTRATION_ACCEPTED, actor=actor, reason=f"registration {registration.id} in force")
 
     def set_calibration(self, calibration: CalibrationInForce | None, *, actor: str = "system") -> Outcome:
         """Put a calibration in force (None withdraws it: the active mode, if any, is left)."""
