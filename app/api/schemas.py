@@ -528,6 +528,20 @@ class CornersOut(Out):
 class ViewerOut(Out):
     port: int | None  # None: the service runs without a viewer
     selection: str | None
+    registration: str | None = None  # the label of the registration the scene shows
+
+
+class ViewerRegistrationIn(Strict):
+    """A stored registration to show in the 3D scene."""
+
+    id: Annotated[int, Field(strict=True, ge=0, lt=2**62)]
+
+
+class ViewerRegistrationOut(Out):
+    registration: str  # the label the scene shows, e.g. "registration 3 (accepted)"
+    id: int
+    state: str
+    mesh: bool  # whether its bone model is drawn (a registration without a model shows its points only)
 
 
 class SelectionOut(Out):

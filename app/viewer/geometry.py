@@ -332,7 +332,10 @@ def registration_drawing(
         if not (isinstance(i, int) and 0 <= i < n):
             raise ValueError(f"excluded: {i!r} is not a fiducial index (0 to {n - 1})")
         excluded[i] = True
-    names = payload.get("fiducial_names")
+    # All names in fiducials.names (the result's fiducial_names follow the fitted ones only).
+    names = fid.get("names") if isinstance(fid, dict) else None
+    if not names or len(names) != n:
+        names = payload.get("fiducial_names")
     names = [str(s) for s in names] if names and len(names) == n else [f"F{i + 1}" for i in range(n)]
     green, red = registration_thresholds(payload.get("fle_mm"))
     predicted = place_points(T, X)

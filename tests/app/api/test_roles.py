@@ -114,6 +114,8 @@ MUTATIONS: dict[tuple[str, str], Mutation] = {
         "view", "PUT", 409, lambda s: "/viewer/selection", {"session": EMPTY_SESSION, "index": 0}
     ),
     ("DELETE", "/viewer/selection"): Mutation("view", "DELETE", 204, lambda s: "/viewer/selection"),
+    ("PUT", "/viewer/registration"): Mutation("view", "PUT", 409, lambda s: "/viewer/registration", {"id": 1}),
+    ("DELETE", "/viewer/registration"): Mutation("view", "DELETE", 204, lambda s: "/viewer/registration"),
     ("POST", "/regions"): Mutation(
         "regions", "POST", 201, lambda s: "/regions", FAR_REGION, cleanup=_delete_all_regions
     ),

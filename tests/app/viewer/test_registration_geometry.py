@@ -54,8 +54,7 @@ def _payload(patient: Patient, *, excluded=(), fle_mm=None, seed=0, surface: int
         "id": 1,
         "state": "proposed",
         "excluded": list(excluded),
-        "fiducial_names": names,
-        "fiducials": {"model": X.tolist(), "measured": Y.tolist()},
+        "fiducials": {"model": X.tolist(), "measured": Y.tolist(), "names": names},
         "check_points": [
             {
                 "name": f"check {k}",

@@ -360,3 +360,53 @@ def test_show_registration_draws_the_bone_and_its_errors_and_clear_removes_them(
     assert viewer.registration is None
     assert clean.node("/camera/registration/bone") is None and clean.node("/camera/registration/measured") is None
     assert "No registration shown" in viewer.gui_registration.content
+
+
+def test_a_stored_registration_is_shown_through_the_api(clean):
+    """``PUT /viewer/registration``: the stored registration of the simulated patient (its mesh
+    uploaded as the dashboard does) is drawn with its model; 404 for an unknown one; DELETE clears."""
+    from app.auth import create_token
+
+    from .test_registration_geometry import _homogeneous
+
+    client = TestClient(clean.app)  # the running app's own TestClient would restart it: requests only
+    token = create_token(clean.app.state.db, "admin")
+    h = {"Authorization": f"Bearer {token}"}
+    plan = client.get("/api/v1/sim/patient", headers=h).json()
+    stl = client.get("/api/v1/sim/patient.stl", headers=h).content
+    model = client.post("/api/v1/models?filename=patient.stl", content=stl, headers=h).json()
+    truth = np.asarray(client.get("/api/v1/sim/truth", headers=h).json()["T_camera_model"])
+    X = np.asarray(plan["fiducials_model"])
+    Y = _homogeneous(truth, X) + np.random.default_rng(5).normal(0, 0.2, X.shape)
+    body = {
+        "model_fiducials": X.tolist(),
+        "measured_fiducials": Y.tolist(),
+        "model_id": model["id"],
+        "targets": plan["targets"],
+        "excluded": [0],
+    }
+    reg = client.post("/api/v1/registrations", json=body, headers=h)
+    assert reg.status_code == 201, reg.text
+    rid = reg.json()["id"]
+    try:
+        r = client.put("/api/v1/viewer/registration", json={"id": rid}, headers=h)
+        assert r.status_code == 200, r.text
+        assert r.json() == {
+            "registration": f"registration {rid} (proposed)",
+            "id": rid,
+            "state": "proposed",
+            "mesh": True,
+        }
+        assert client.get("/api/v1/viewer", headers=h).json()["registration"] == f"registration {rid} (proposed)"
+        V, _ = clean.app.state.models.mesh(model["id"])
+        T = np.asarray(reg.json()["T_camera_model"])
+        np.testing.assert_allclose(
+            clean.node("/camera/registration/bone").vertices / MM, _homogeneous(T, V), atol=FLOAT32_MM
+        )
+        assert clean.viewer.drawn_registration.excluded.tolist() == [True] + [False] * (len(X) - 1)
+        assert client.put("/api/v1/viewer/registration", json={"id": rid + 1000}, headers=h).status_code == 404
+        assert clean.viewer.registration == f"registration {rid} (proposed)"  # kept
+        assert client.delete("/api/v1/viewer/registration", headers=h).status_code == 204
+        assert clean.viewer.registration is None and clean.node("/camera/registration/bone") is None
+    finally:
+        clean.viewer.clear_registration()
