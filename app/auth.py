@@ -32,6 +32,7 @@ PERMISSIONS: dict[str, frozenset[str]] = {
     "acknowledge": frozenset({"technician", "surgeon", "admin"}),
     "regions": frozenset({"surgeon", "admin"}),  # the forbidden regions are part of the surgical plan
     "view": frozenset(ROLES),  # what the shared 3D scene shows (the selected pose)
+    "pointer": frozenset({"surgeon", "technician", "admin"}),  # pivot-calibrate and digitise with the pointer
 }
 
 

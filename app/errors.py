@@ -60,6 +60,14 @@ class ViewerUnavailable(Conflict):
     """The service runs without the 3D viewer."""
 
 
+class PointerNotCalibrated(Conflict):
+    """The tracked pointer has no tip offset yet: it needs a pivot calibration first."""
+
+
+class PointerNotVisible(Conflict):
+    """The stereo camera does not see the pointer's board (out of view, covered, edge-on)."""
+
+
 #: error class → (HTTP status, stable code). The order does not matter: the MRO decides.
 ERROR_TABLE: dict[type[Exception], tuple[int, str]] = {
     Unauthorized: (401, "unauthorized"),
@@ -73,6 +81,8 @@ ERROR_TABLE: dict[type[Exception], tuple[int, str]] = {
     BoardNotMeasured: (409, "board_not_measured"),
     CameraUnavailable: (409, "camera_unavailable"),
     ViewerUnavailable: (409, "viewer_unavailable"),
+    PointerNotCalibrated: (409, "pointer_not_calibrated"),
+    PointerNotVisible: (409, "pointer_not_visible"),
     HybridCalError: (422, "calibration_error"),
     InputError: (422, "invalid_input"),
     ReachError: (422, "unreachable"),

@@ -28,6 +28,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
 from app.api import api_router
+from app.api.routes import pointer as pointer_routes
 from app.auth import TokenCache
 from app.db import open_database
 from app.errors import ERROR_TABLE, STATUS_CODES, Unauthorized, http_error
@@ -161,6 +162,7 @@ def create_app(settings: Settings | None = None, *, stop_requested: Callable[[],
     app.state.hub = EventHub()
 
     app.include_router(api_router)
+    app.include_router(pointer_routes.router, prefix=api_router.prefix, responses=api_router.responses)
 
     def _error(status: int, detail, code: str, error: str | None = None, headers: dict | None = None):
         body = {"detail": detail, "code": code} | ({"error": error} if error else {})

@@ -3,6 +3,7 @@ services they call, as ``Annotated`` aliases (the FastAPI full-stack template's 
 
 from __future__ import annotations
 
+import threading
 from typing import Annotated
 
 from fastapi import Depends, Request
@@ -15,6 +16,7 @@ from app.events import EventHub
 from app.runtime import Runtime
 from app.services.audit import AuditStore
 from app.services.capture import CaptureService
+from app.services.pointer import PointerService
 from app.services.regions import RegionService
 from app.services.sessions import SessionService
 from app.settings import Settings
@@ -86,3 +88,21 @@ AuditDep = Annotated[AuditStore, Depends(_app_state("audit"))]
 HubDep = Annotated[EventHub, Depends(_app_state("hub"))]
 SettingsDep = Annotated[Settings, Depends(_app_state("settings"))]
 ViewerDep = Annotated[Viewer | None, Depends(_app_state("viewer"))]
+
+
+CanPoint = Annotated[Principal, Depends(require("pointer"))]
+_POINTER_LOCK = threading.Lock()
+
+
+def pointer_service(request: Request) -> PointerService:
+    """The runtime's pointer service, built on first use (plain ``def``: in the thread pool, as its
+    simulated pointer's renderer takes a moment to build; once per app, under a lock)."""
+    state = request.app.state
+    with _POINTER_LOCK:
+        svc = getattr(state, "pointer", None)
+        if svc is None:
+            svc = state.pointer = PointerService(state.runtime)
+    return svc
+
+
+PointerDep = Annotated[PointerService, Depends(pointer_service)]

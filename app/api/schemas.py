@@ -491,3 +491,85 @@ class RegionOut(Out):
     kind: str
     params: dict[str, Any]  # mm, camera frame (as created)
     created_at: str
+
+
+# ------------------------------------------------------------------------ the tracked pointer
+MAX_POINTER_FRAMES = 32  # a digitised point's frames (≈ 70 ms each on the simulator)
+MAX_PIVOT_POSES = 40
+
+
+class PivotIn(Strict):
+    """A pivot calibration from ``poses`` stereo pairs of the pointer pivoted in a divot."""
+
+    poses: Annotated[int, Field(strict=True, ge=4, le=MAX_PIVOT_POSES)] = 16
+
+
+class DigitiseIn(Strict):
+    """The pointer's tip, averaged over ``frames`` stereo pairs of the still pointer."""
+
+    frames: Annotated[int, Field(strict=True, ge=1, le=MAX_POINTER_FRAMES)] = 8
+
+
+class SimPointerIn(Strict):
+    """Where the simulated pointer's tip goes: a point of the simulated patient (model/CT frame) or
+    of the camera frame (mm); exactly one of the two."""
+
+    touch_model_mm: Vec3 | None = None
+    touch_camera_mm: Vec3 | None = None
+
+    @model_validator(mode="after")
+    def _one_point(self):
+        if (self.touch_model_mm is None) == (self.touch_camera_mm is None):
+            raise ValueError("give exactly one of touch_model_mm and touch_camera_mm")
+        return self
+
+
+class PointerToolOut(Out):
+    """The pointer's board (contract §7's ChArUco ``pattern``) and its drawing's tip."""
+
+    kind: Literal["charuco"]
+    dictionary: str
+    rows: int
+    cols: int
+    square_mm: float
+    marker_mm: float
+    nominal_tip_offset_mm: list[float]
+
+
+class PointerOut(Out):
+    """``tracked``: the board was measured in a frame just now; ``tip_camera_mm`` the tip there
+    (calibrated and tracked only); ``tip_offset_mm`` the pivot calibration's (pointer frame)."""
+
+    tracked: bool
+    calibrated: bool
+    tip_offset_mm: list[float] | None
+    pivot_rms_mm: float | None
+    tip_camera_mm: list[float] | None
+    reason: str
+    simulated: bool
+    tool: PointerToolOut
+
+
+class PivotOut(Out):
+    tip_offset_mm: list[float]
+    pivot_camera_mm: list[float]
+    rms_mm: float
+    n_poses: int
+    residuals_mm: list[float]
+    spread_deg: float
+    tip_offset_sigma_mm: list[float]  # per axis, pointer frame
+    calibrated_at: str
+    operator: str
+
+
+class DigitiseOut(Out):
+    point_camera_mm: list[float]
+    covariance_mm2: list[list[float]]
+    n_frames: int
+    tool_rms_mm: float
+
+
+class SimPointerOut(Out):
+    tip_camera_mm: list[float]  # where the tip now is (the truth)
+    T_camera_pointer: Matrix4
+    in_view: bool  # every corner of the board inside both images

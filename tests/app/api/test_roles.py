@@ -71,6 +71,12 @@ def _then(f, path: str):
     return setup
 
 
+def _pointer_calibrated(svc: Service) -> None:
+    if not svc.get("/pointer").json()["calibrated"]:
+        r = svc.post("/pointer/pivot", json={"poses": 4})
+        assert r.status_code == 200, r.text
+
+
 FAR_REGION = {"name": "far", "kind": "sphere", "params": {"centre": [0, 0, 9000], "radius": 1}}
 STANDBY = Service.to_standby
 
@@ -119,6 +125,14 @@ MUTATIONS: dict[tuple[str, str], Mutation] = {
     ),
     ("DELETE", "/regions/{rid}"): Mutation(
         "regions", "DELETE", 204, lambda s: f"/regions/{_region(s)}", cleanup=_delete_all_regions
+    ),
+    ("POST", "/pointer/pivot"): Mutation("pointer", "POST", 200, lambda s: "/pointer/pivot", {"poses": 4}),
+    # Digitising needs a pivot calibration (made by the pivot's own role runs, or here as admin).
+    ("POST", "/pointer/digitise"): Mutation(
+        "pointer", "POST", 200, _then(_pointer_calibrated, "/pointer/digitise"), {"frames": 1}
+    ),
+    ("POST", "/sim/pointer"): Mutation(
+        "pointer", "POST", 200, lambda s: "/sim/pointer", {"touch_camera_mm": [0.0, 0.0, 800.0]}
     ),
 }
 
