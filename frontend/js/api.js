@@ -3,9 +3,10 @@
 import { S } from "./state.js";
 
 export class ApiError extends Error {
-  constructor(status, detail) {
+  constructor(status, detail, code = null) {
     super(detail);
     this.status = status;
+    this.code = code; // the service's stable code (e.g. "pointer_not_visible"), when it gives one
   }
 }
 
@@ -35,6 +36,6 @@ export async function api(path, { method = "GET", body, bytes, raw = false } = {
   const text = await r.text();
   let data = null;
   try { data = text ? JSON.parse(text) : null; } catch { data = { detail: text }; }
-  if (!r.ok) throw new ApiError(r.status, detailOf(data, r.status));
+  if (!r.ok) throw new ApiError(r.status, detailOf(data, r.status), data && data.code);
   return data;
 }

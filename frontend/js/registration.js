@@ -155,27 +155,60 @@ async function pivot() {
   await refreshPointer();
 }
 
-// One digitised point (camera frame): in simulation the simulated pointer is put on the model
-// point first (what a surgeon's hand does); outside it, wherever the pointer's tip is now.
+// One digitised point (camera frame): outside simulation, wherever the pointer's tip is now. In
+// simulation the simulated pointer is first put on the model point (what a surgeon's hand does);
+// its board, tilted at random, may then be out of the camera's view (409 pointer_not_visible):
+// it is put there again at another tilt, as a surgeon turns the pointer to the camera.
+const SIM_TOUCH_ATTEMPTS = 12;
 async function digitisePoint(modelPoint) {
-  if (R.simAvailable && modelPoint) await api("/sim/pointer", { method: "POST", body: { touch_model_mm: modelPoint } });
-  return api("/pointer/digitise", { method: "POST", body: {} });
+  const digitise = () => api("/pointer/digitise", { method: "POST", body: {} });
+  if (!(R.simAvailable && modelPoint)) return digitise();
+  let last = null;
+  for (let attempt = 0; attempt < SIM_TOUCH_ATTEMPTS; attempt++) {
+    await api("/sim/pointer", { method: "POST", body: { touch_model_mm: modelPoint } });
+    try {
+      return await digitise();
+    } catch (e) {
+      if (!(e instanceof ApiError && e.code === "pointer_not_visible")) throw e;
+      last = e;
+    }
+  }
+  throw new Error(`${last.message} (the simulated pointer placed ${SIM_TOUCH_ATTEMPTS} times)`);
 }
 
 async function digitiseFiducial(i) {
   const f = R.fiducials[i];
   setText($("#digitise-state"), `digitising ${f.name}…`);
-  const out = await digitisePoint(f.model);
+  let out;
+  try {
+    out = await digitisePoint(f.model);
+  } catch (e) {
+    setText($("#digitise-state"), `${f.name} not digitised: ${e.message}`);
+    throw e;
+  }
   f.measured = out.point_camera_mm;
   f.cov = out.covariance_mm2;
   setText($("#digitise-state"), `${f.name} digitised (${out.n_frames} frames)`);
   render();
 }
 
+// Each point in turn; one that cannot be digitised does not stop the others (all are named after).
+async function eachPoint(items, fn) {
+  const failed = [];
+  for (const item of items) {
+    try {
+      await fn(item);
+    } catch (e) {
+      failed.push(`${item.name}: ${e.message}`);
+    }
+  }
+  if (failed.length) throw new Error(`${failed.length} of ${items.length} not digitised — ${failed.join("; ")}`);
+}
+
 async function digitiseAll() {
-  await run("digitise", async () => {
-    for (let i = 0; i < R.fiducials.length; i++) if (!R.fiducials[i].measured) await digitiseFiducial(i);
-  });
+  await run("digitise", () => eachPoint(
+    R.fiducials.map((f, i) => ({ name: f.name, i })).filter(({ i }) => !R.fiducials[i].measured),
+    ({ i }) => digitiseFiducial(i)));
 }
 
 // A point on the mesh, uniformly by area (model frame).
@@ -221,10 +254,10 @@ async function digitiseSurface() {
 async function digitiseChecks() {
   await run("check points", async () => {
     const todo = R.checks.filter((c) => !c.measured);
-    for (const c of R.simAvailable ? todo : todo.slice(0, 1)) { // outside simulation: the next one, held by hand
+    await eachPoint(R.simAvailable ? todo : todo.slice(0, 1), async (c) => { // outside simulation: the next, held by hand
       c.measured = (await digitisePoint(c.model)).point_camera_mm;
-      render();
-    }
+      renderPlan();
+    });
   });
 }
 
@@ -328,7 +361,7 @@ function renderPlan() {
     tr.dataset.index = i;
     tr.classList.toggle("digitised", !!f.measured);
     tr.innerHTML = `<td></td><td>${xyz(f.model)}</td><td class="measured">${xyz(f.measured, 2)}</td>` +
-      `<td>${sigma(f.cov)}</td><td><button class="digitise" data-may="register">Digitise</button></td>`;
+      `<td>${sigma(f.cov)}</td><td><button class="digitise" data-may="pointer">Digitise</button></td>`;
     tr.firstChild.textContent = f.name; // names come from files: text, not markup
     tr.querySelector(".digitise").onclick = () => run("digitise", () => digitiseFiducial(i));
     return tr;
@@ -418,7 +451,7 @@ function render() {
 // Called by controls.js after it sets every [data-may] from the role: the step's own conditions.
 export function updateRegistrationControls() {
   const busy = !!R.busy;
-  const reg = may("register");
+  const reg = may("pointer"); // the per-fiducial Digitise buttons
   const digitised = R.fiducials.filter((f) => f.measured).length;
   const r = R.result;
   const set = (sel, disabled, why = "") => {
@@ -430,7 +463,7 @@ export function updateRegistrationControls() {
   $("#sim-patient").classList.toggle("hidden", !R.simAvailable);
   set("#sim-patient", busy, "busy");
   set("#model-file", busy, "busy");
-  set("#pivot", busy || !(R.pointer && R.pointer.tracked), busy ? "busy" : "the camera does not see the pointer");
+  set("#pivot", busy, "busy"); // a pointer out of view: the service says so (409), shown in the notice
   set("#digitise-all", busy || !R.simAvailable || digitised === R.fiducials.length || !R.fiducials.length,
     !R.simAvailable ? "in simulation only: hold the pointer on each fiducial and press its Digitise" : "nothing left to digitise");
   set("#digitise-surface", busy || !R.model, "load the bone model first");

@@ -29,6 +29,12 @@ def _sign_in(page, live_service, role: str, expect) -> None:
     expect(page.locator("#who")).to_contain_text(f"Signed in as {role}")
 
 
+def _real_errors(errors: list[str]) -> list[str]:
+    """Console errors but the browser's own line for an answer the page handles: 404 (no
+    registration in force yet) and 409 (the simulated pointer's board out of view, placed again)."""
+    return [e for e in errors if not re.search(r"Failed to load resource: .* status of (404|409)", e)]
+
+
 def _mm(text: str) -> float:
     return float(re.match(r"\s*([0-9.]+)", text).group(1))
 
@@ -52,9 +58,12 @@ def test_register_the_simulated_patient_exclude_refit_accept(live_service, page,
     expect(page.locator("#pointer-status")).to_contain_text("calibrated (pivot RMS", timeout=STEP_TIMEOUT_MS)
     page.click("#digitise-all")
     expect(page.locator("#fiducial-table tbody tr.digitised")).to_have_count(n, timeout=STEP_TIMEOUT_MS)
-    if k:
-        page.click("#digitise-checks")
-        expect(page.locator("#checks-info")).to_contain_text(f"{k} of {k}", timeout=STEP_TIMEOUT_MS)
+    # The check points: the simulated pointer's board may stay out of view for one near the image's
+    # edge (the page then names it and goes on): those digitised are the ones checked below.
+    page.click("#digitise-checks")
+    expect(page.locator("#register")).to_be_enabled(timeout=STEP_TIMEOUT_MS)  # the run is over
+    digitised_checks = int(re.match(r"(\d+) of", page.locator("#checks-info").text_content()).group(1))
+    assert digitised_checks >= min(k, 2), page.locator("#notice").text_content()
 
     # 4. Register: the residual of each fiducial, the FRE, the predicted TRE, the check points.
     page.click("#register")
@@ -85,16 +94,22 @@ def test_register_the_simulated_patient_exclude_refit_accept(live_service, page,
     assert reg["id"] == refit_id and reg["state"] == "accepted" and reg["excluded"] == [worst]
     # The page's numbers are the API's.
     expect(page.locator("#reg-fre")).to_have_text(f"{reg['fre_mm']:.3f} mm")
-    shown_tre = dict(zip(page.locator("#tre-table tbody td:first-child").all_text_contents(),
-                         (_mm(t) for t in page.locator("#tre-table td.tre").all_text_contents()), strict=True))
+    shown_tre = dict(
+        zip(
+            page.locator("#tre-table tbody td:first-child").all_text_contents(),
+            (_mm(t) for t in page.locator("#tre-table td.tre").all_text_contents()),
+            strict=True,
+        )
+    )
     assert shown_tre == {name: round(v, 3) for name, v in reg["predicted_tre_mm"].items()}
     shown = [_mm(t) for t in page.locator("#residual-table td.residual").all_text_contents()]
     fitted = [r for i, r in enumerate(shown) if i != worst]
     np.testing.assert_allclose(fitted, np.round(reg["residuals_mm"], 3), atol=0)
     assert shown[worst] == round(reg["excluded_residuals_mm"][str(worst)], 3)
-    if k:
-        checks = [_mm(t) for t in page.locator("#check-table td.check").all_text_contents()]
-        assert checks == [round(c["error_mm"], 3) for c in reg["check_points"]]
+    checks = [_mm(t) for t in page.locator("#check-table td.check").all_text_contents()]
+    assert len(checks) == len(reg["check_points"]) == digitised_checks
+    assert checks == [round(c["error_mm"], 3) for c in reg["check_points"]]
+    expect(page.locator("#reg-check-rms")).to_have_text(f"{reg['check_rms_mm']:.3f} mm")
     # The accepted pose against the simulator's truth, at each target.
     T, T_true = np.asarray(reg["T_camera_model"]), np.asarray(truth["T_camera_model"])
     for name, p in plan["targets"].items():
@@ -110,4 +125,4 @@ def test_register_the_simulated_patient_exclude_refit_accept(live_service, page,
     page.wait_for_timeout(3000)  # the viewer's first frames on SwiftShader (the pictures only)
     shot(page, "readme-registration", full_page=False)
     shot(page.locator("#viewer-registration"), "readme-registration-scene")
-    assert not console_errors, console_errors
+    assert not _real_errors(console_errors), console_errors
