@@ -413,11 +413,20 @@ def registration_drawing(
 
 def registration_view(d: RegistrationDrawing, fov_rad: float, up: Array) -> tuple[Array, Array]:
     """A camera ``(position, look_at)`` (3,) each, scene units, that frames the registration's bone
-    (its mesh, else its fiducials and surface points)."""
+    (its mesh, else its fiducials and surface points) as the stereo camera sees it: from the camera
+    frame's origin side, on the line of sight to the bone's centre (the robot, tracked by the same
+    camera, stands beyond the patient, not between), raised a little along ``up``; far enough that
+    the bone's bounding sphere fits ``fov_rad``."""
     parts = [d.fiducials_measured, d.fiducials_predicted]
     if d.mesh_vertices is not None:
         parts.append(d.mesh_vertices)
     if d.surface_points is not None:
         parts.append(d.surface_points)
     pts = np.vstack(parts) * MM
-    return initial_view(pts, up, fov_rad, min_radius=0.02)
+    centre = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
+    radius = max(float(np.linalg.norm(pts - centre, axis=1).max()), 0.02)
+    up = _unit_or(np.asarray(up, dtype=float), np.array([0.0, 0.0, 1.0]))
+    toward_camera = _unit_or(-centre, -perpendicular(up))
+    direction = _unit_or(toward_camera + 0.25 * up, toward_camera)
+    distance = 1.15 * radius / np.sin(fov_rad / 2)
+    return centre + distance * direction, centre

@@ -10,8 +10,8 @@ camera controls assume, so the robot's millimetres are scaled by :data:`~.geomet
     /camera/regions/<i>               the supervisor's forbidden regions, translucent
     /camera/tool, /camera/clearance   the tracked tool tip; a line and label to the nearest region (risk colour)
     /camera/selection/...             a selected pose: measured and predicted corners, residual vectors
-    /camera/registration/...          a registration of the patient's anatomy: the bone mesh placed at
-                                      T_camera_model, measured and mapped model fiducials with their
+    /camera/registration_bone         pose T_camera_model of the registration shown: its bone mesh (model frame)
+    /camera/registration/...          the registration's measured and mapped model fiducials with their
                                       residuals, surface points by distance, predicted-TRE spheres, check points
     /camera/mode_label, mode_lamp     the supervisor's mode (also at the top of the GUI panel)
 
@@ -153,6 +153,7 @@ class Viewer:
         self._selection_handles: dict[str, Any] = {}
         self._registration: tuple[str, RegistrationDrawing] | None = None
         self._registration_handles: dict[str, Any] = {}
+        self._bone: tuple[Array, Array, Any, Any] | None = None  # model V, F, frame and mesh handles
         with self.server.atomic():
             self._build_scene()
             self._build_gui()
@@ -430,16 +431,7 @@ class Viewer:
             self._remove_registration_nodes()
             self._registration = (str(label), d)
             h: dict[str, Any] = {}
-            if d.mesh_vertices is not None:
-                # Translucent: the fiducials (bone screws) sit on the surface, half of them behind it.
-                h["bone"] = sc.add_mesh_simple(
-                    "/camera/registration/bone",
-                    f32(d.mesh_vertices),
-                    d.mesh_faces,
-                    color=BONE_COLOR,
-                    opacity=0.55,
-                    side="double",
-                )
+            self._place_bone(d, vertices, faces)
             h["measured"] = sc.add_point_cloud(
                 "/camera/registration/measured",
                 f32(d.fiducials_measured),
@@ -527,10 +519,43 @@ class Viewer:
             self.gui_registration.content = registration_markdown(str(label), payload, d)
             self._look(*registration_view(d, self.server.initial_camera.fov, self._up), initial=True)
 
+    def _place_bone(self, d: RegistrationDrawing, vertices: Array | None, faces: Array | None) -> None:
+        """The bone mesh in its model frame under ``/camera/registration_bone``, posed at
+        ``T_camera_model``: a re-fit or an accept of the same model moves the frame; only a
+        different model sends its mesh (50 000 triangles) again."""
+        if vertices is None:
+            self._remove_bone()
+            return
+        V, F = np.asarray(vertices, dtype=float), np.asarray(faces)
+        bone = self._bone
+        if bone is None or not (np.array_equal(bone[0], V) and np.array_equal(bone[1], F)):
+            self._remove_bone()
+            sc = self.server.scene
+            frame = sc.add_frame("/camera/registration_bone", show_axes=True, axes_length=0.03, axes_radius=0.001)
+            # Translucent: the fiducials (bone screws) sit on the surface, half of them behind it.
+            mesh = sc.add_mesh_simple(
+                "/camera/registration_bone/mesh",
+                (V * MM).astype(np.float32),
+                F,
+                color=BONE_COLOR,
+                opacity=0.55,
+                side="double",
+            )
+            bone = self._bone = (V.copy(), F.copy(), frame, mesh)
+        T = d.T_camera_model
+        bone[2].wxyz, bone[2].position = wxyz(T[:3, :3]), T[:3, 3] * MM
+
+    def _remove_bone(self) -> None:
+        if self._bone is not None:
+            self._bone[3].remove()
+            self._bone[2].remove()
+            self._bone = None
+
     def clear_registration(self) -> None:
         """Remove the registration from the scene; new browsers open on the robot again."""
         with self._lock, self.server.atomic():
             self._remove_registration_nodes()
+            self._remove_bone()
             self._registration = None
             self.gui_registration.content = "No registration shown."
             cam0 = self.server.initial_camera

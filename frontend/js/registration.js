@@ -312,6 +312,19 @@ async function showInViewer(id) {
   await api("/viewer/registration", { method: "PUT", body: { id } });
 }
 
+// The 3D scene beside the step loads when asked: without a GPU its WebGL start-up holds the page
+// (the iframe shares its renderer) for seconds, which should not fall on a digitise or a fit.
+function loadViewer() {
+  if (S.viewerPort == null) {
+    notify("The service runs without a 3D viewer (--viewer-port 0).");
+    return;
+  }
+  const frame = $("#viewer-registration");
+  if (!frame.src) frame.src = `${location.protocol}//${location.hostname}:${S.viewerPort}/`;
+  frame.classList.remove("hidden");
+  $("#scene-placeholder").classList.add("hidden");
+}
+
 export async function refreshInForce() {
   try {
     R.inForce = await api("/registration");
@@ -553,5 +566,6 @@ export function wireRegistration() {
   $("#refit").onclick = () => register(true);
   $("#reg-accept").onclick = () => decide("accept");
   $("#reg-reject").onclick = () => decide("reject");
+  $("#show-scene").onclick = loadViewer;
   setInterval(pollPointer, 2000);
 }

@@ -13,7 +13,6 @@ export function showTab(name) {
   const url = S.viewerPort != null ? `${location.protocol}//${location.hostname}:${S.viewerPort}/` : null;
   // The viewer's WebGL page loads when its tab is first shown, not with the dashboard.
   if (name === "inspection" && url && !$("#viewer-inspect").src) $("#viewer-inspect").src = url;
-  if (name === "registration" && url && !$("#viewer-registration").src) $("#viewer-registration").src = url;
   if (name === "scene" && url && !$("#viewer-full").src) $("#viewer-full").src = url;
   if (url) $("#viewer-link").href = url;
   if (name === "inspection") refreshPoses();

@@ -203,6 +203,10 @@ def test_the_view_frames_the_bone(patient):
     cos = rays @ axis / np.linalg.norm(rays, axis=1)
     assert cos.min() > np.cos(np.radians(25))  # every point inside the field of view
     assert np.linalg.norm(position - look_at) < 1.0  # close to the bone (m), not the whole room
+    # From the stereo camera's side (the robot stands beyond the patient): nearer the camera's origin.
+    assert np.linalg.norm(position) < np.linalg.norm(look_at) - 0.1
+    away = (look_at - position) / np.linalg.norm(look_at - position)
+    assert away @ (look_at / np.linalg.norm(look_at)) > np.cos(np.radians(20))
 
 
 @pytest.mark.parametrize(

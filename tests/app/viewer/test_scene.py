@@ -308,6 +308,18 @@ def test_a_failing_part_is_logged_once_and_the_loop_carries_on(clean, caplog):
     assert viewer.errors == errors, "recovered once the regions can be drawn"
 
 
+def _placed_bone(running: Running) -> np.ndarray:
+    """The bone mesh's vertices (V, 3) mm in the camera frame, as the scene places them: its frame's
+    pose applied to the mesh's model-frame vertices."""
+    from scipy.spatial.transform import Rotation
+
+    frame = running.node("/camera/registration_bone")
+    w, x, y, z = frame.wxyz
+    R = Rotation.from_quat([x, y, z, w]).as_matrix()
+    V = running.node("/camera/registration_bone/mesh").vertices.astype(float) / MM
+    return V @ R.T + np.asarray(frame.position) / MM
+
+
 def test_show_registration_draws_the_bone_and_its_errors_and_clear_removes_them(clean):
     """A registration of the simulated patient (the real core): the placed bone, residuals, TRE
     spheres and check points are in the scene, in metres; a payload it cannot draw changes nothing."""
@@ -324,8 +336,7 @@ def test_show_registration_draws_the_bone_and_its_errors_and_clear_removes_them(
         assert viewer.registration == "registration 1 (proposed)"
         d = viewer.drawn_registration
         T = np.asarray(p["T_camera_model"])
-        bone = clean.node("/camera/registration/bone")
-        np.testing.assert_allclose(bone.vertices / MM, _homogeneous(T, V), atol=FLOAT32_MM)
+        np.testing.assert_allclose(_placed_bone(clean), _homogeneous(T, V), atol=FLOAT32_MM)
         measured = clean.node("/camera/registration/measured")
         np.testing.assert_allclose(measured.points / MM, p["fiducials"]["measured"], atol=FLOAT32_MM)
         res = clean.node("/camera/registration/residuals")
@@ -354,11 +365,17 @@ def test_show_registration_draws_the_bone_and_its_errors_and_clear_removes_them(
         with pytest.raises(ValueError, match="rigid"):
             viewer.show_registration(bad, V, F)
         assert viewer.registration == "registration 1 (proposed)"
-        assert clean.node("/camera/registration/bone") is not None
+        assert clean.node("/camera/registration_bone/mesh") is not None
+        # Another fit of the same model moves the bone's frame; the mesh is not sent again.
+        mesh = clean.node("/camera/registration_bone/mesh")
+        moved = _payload(patient, fle_mm=0.3, seed=4)
+        viewer.show_registration(moved, V, F)
+        assert clean.node("/camera/registration_bone/mesh") is mesh
+        np.testing.assert_allclose(_placed_bone(clean), _homogeneous(np.asarray(moved["T_camera_model"]), V), atol=1e-3)
     finally:
         viewer.clear_registration()
     assert viewer.registration is None
-    assert clean.node("/camera/registration/bone") is None and clean.node("/camera/registration/measured") is None
+    assert clean.node("/camera/registration_bone/mesh") is None and clean.node("/camera/registration/measured") is None
     assert "No registration shown" in viewer.gui_registration.content
 
 
@@ -400,13 +417,11 @@ def test_a_stored_registration_is_shown_through_the_api(clean):
         assert client.get("/api/v1/viewer", headers=h).json()["registration"] == f"registration {rid} (proposed)"
         V, _ = clean.app.state.models.mesh(model["id"])
         T = np.asarray(reg.json()["T_camera_model"])
-        np.testing.assert_allclose(
-            clean.node("/camera/registration/bone").vertices / MM, _homogeneous(T, V), atol=FLOAT32_MM
-        )
+        np.testing.assert_allclose(_placed_bone(clean), _homogeneous(T, V), atol=FLOAT32_MM)
         assert clean.viewer.drawn_registration.excluded.tolist() == [True] + [False] * (len(X) - 1)
         assert client.put("/api/v1/viewer/registration", json={"id": rid + 1000}, headers=h).status_code == 404
         assert clean.viewer.registration == f"registration {rid} (proposed)"  # kept
         assert client.delete("/api/v1/viewer/registration", headers=h).status_code == 204
-        assert clean.viewer.registration is None and clean.node("/camera/registration/bone") is None
+        assert clean.viewer.registration is None and clean.node("/camera/registration_bone/mesh") is None
     finally:
         clean.viewer.clear_registration()
