@@ -411,12 +411,15 @@ def registration_drawing(
     )
 
 
-def registration_view(d: RegistrationDrawing, fov_rad: float, up: Array) -> tuple[Array, Array]:
+def registration_view(
+    d: RegistrationDrawing, fov_rad: float, up: Array, avoid: Array | None = None
+) -> tuple[Array, Array]:
     """A camera ``(position, look_at)`` (3,) each, scene units, that frames the registration's bone
-    (its mesh, else its fiducials and surface points) as the stereo camera sees it: from the camera
-    frame's origin side, on the line of sight to the bone's centre (the robot, tracked by the same
-    camera, stands beyond the patient, not between), raised a little along ``up``; far enough that
-    the bone's bounding sphere fits ``fov_rad``."""
+    (its mesh, else its fiducials and surface points), far enough that its bounding sphere fits
+    ``fov_rad``. Seen from the stereo camera's side (on the line of sight from the camera frame's
+    origin); with ``avoid`` (3,) scene units (the robot's base), from the side of the line from it
+    to the bone (perpendicular to ``up``), a little away from it, tipped toward the camera: the
+    robot beside the patient stands beside the bone in the picture, not in front of it."""
     parts = [d.fiducials_measured, d.fiducials_predicted]
     if d.mesh_vertices is not None:
         parts.append(d.mesh_vertices)
@@ -428,5 +431,14 @@ def registration_view(d: RegistrationDrawing, fov_rad: float, up: Array) -> tupl
     up = _unit_or(np.asarray(up, dtype=float), np.array([0.0, 0.0, 1.0]))
     toward_camera = _unit_or(-centre, -perpendicular(up))
     direction = _unit_or(toward_camera + 0.25 * up, toward_camera)
+    if avoid is not None:
+        # Across the line from the robot's base to the bone, on the camera's side: the robot then
+        # stands beside the bone in the picture, neither in front of it nor right behind it.
+        away = centre - np.asarray(avoid, dtype=float)
+        away = _unit_or(away - (away @ up) * up, perpendicular(up))
+        side = np.cross(up, away)
+        if side @ toward_camera < 0:
+            side = -side
+        direction = _unit_or(side + 0.4 * away + 0.5 * toward_camera, side)
     distance = 1.15 * radius / np.sin(fov_rad / 2)
     return centre + distance * direction, centre

@@ -313,7 +313,7 @@ class Viewer:
         def _(_event) -> None:
             reg = self._registration
             if reg is not None:
-                self._look(*registration_view(reg[1], self.server.initial_camera.fov, self._up), initial=False)
+                self._look(*self._registration_view(reg[1]), initial=False)
 
         @self.gui_color_max.on_update
         def _(_event) -> None:
@@ -517,7 +517,7 @@ class Viewer:
                     )
             self._registration_handles = h
             self.gui_registration.content = registration_markdown(str(label), payload, d)
-            self._look(*registration_view(d, self.server.initial_camera.fov, self._up), initial=True)
+            self._look(*self._registration_view(d), initial=True)
 
     def _place_bone(self, d: RegistrationDrawing, vertices: Array | None, faces: Array | None) -> None:
         """The bone mesh in its model frame under ``/camera/registration_bone``, posed at
@@ -565,6 +565,11 @@ class Viewer:
         for handle in self._registration_handles.values():
             handle.remove()
         self._registration_handles = {}
+
+    def _registration_view(self, d: RegistrationDrawing) -> tuple[Array, Array]:
+        """The bone framed from across it from the robot's base (the arm stands behind it)."""
+        T_a, _ = self._frames_in_use()
+        return registration_view(d, self.server.initial_camera.fov, self._up, avoid=T_a[:3, 3] * MM)
 
     def _look(self, position: Array, look_at: Array, *, initial: bool) -> None:
         """Turn every connected browser's camera (and, if ``initial``, that of browsers to come) to

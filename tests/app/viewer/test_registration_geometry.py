@@ -209,6 +209,22 @@ def test_the_view_frames_the_bone(patient):
     assert away @ (look_at / np.linalg.norm(look_at)) > np.cos(np.radians(20))
 
 
+def test_the_view_keeps_the_robot_behind_the_bone(patient):
+    d = registration_drawing(_payload(patient))
+    up = np.array([0.0, 0.0, 1.0])
+    base = place_points(patient.T_camera_model, np.zeros((1, 3)))[0] * MM + [0.1, 0.05, -0.04]  # beside it
+    position, look_at = registration_view(d, np.radians(50), up, avoid=base)
+    to_base = base - look_at
+    to_eye = position - look_at
+    # Seen from the side of the base-to-bone line, a little away from the base (horizontally): the
+    # base is off the line of sight, and not between the eye and the bone.
+    h = lambda v: v - (v @ up) * up  # noqa: E731
+    cos = h(to_eye) @ h(to_base) / (np.linalg.norm(h(to_eye)) * np.linalg.norm(h(to_base)))
+    assert -0.7 < cos < 0.0
+    sight = -to_eye / np.linalg.norm(to_eye)
+    assert np.linalg.norm(np.cross(sight, base - position)) > 0.05  # the base 5 cm or more off the line of sight
+
+
 @pytest.mark.parametrize(
     "mend, match",
     [
