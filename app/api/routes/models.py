@@ -38,12 +38,12 @@ def list_models(models: ModelsDep, _: CanRead) -> list[dict]:
     return models.list()
 
 
-@router.get("/{mid}", response_model=BoneModelOut)
-def get_model(mid: int, models: ModelsDep, _: CanRead) -> dict:
-    return models.get(mid)
+@router.get("/{model_id}", response_model=BoneModelOut)
+def get_model(model_id: int, models: ModelsDep, _: CanRead) -> dict:
+    return models.get(model_id)
 
 
-@router.get("/{mid}/mesh", response_model=MeshOut)
-def get_mesh(mid: int, models: ModelsDep, _: CanRead) -> dict:
+@router.get("/{model_id}/mesh", response_model=MeshOut)
+def get_mesh(model_id: int, models: ModelsDep, _: CanRead) -> dict:
     """The model's vertices (V×3, mm, model frame) and faces (F×3), as stored."""
-    return models.mesh_json(mid)
+    return models.mesh_json(model_id)

@@ -23,21 +23,21 @@ def list_registrations(registrations: RegistrationsDep, _: CanRead) -> list[dict
     return registrations.list()
 
 
-@router.get("/registrations/{rid}", response_model=RegistrationOut, response_model_exclude_unset=True)
-def get_registration(rid: int, registrations: RegistrationsDep, _: CanRead) -> dict:
-    return registrations.get(rid)
+@router.get("/registrations/{reg_id}", response_model=RegistrationOut, response_model_exclude_unset=True)
+def get_registration(reg_id: int, registrations: RegistrationsDep, _: CanRead) -> dict:
+    return registrations.get(reg_id)
 
 
-@router.post("/registrations/{rid}/accept", response_model=RegistrationOut, response_model_exclude_unset=True)
-def accept_registration(rid: int, registrations: RegistrationsDep, p: CanRegister) -> dict:
+@router.post("/registrations/{reg_id}/accept", response_model=RegistrationOut, response_model_exclude_unset=True)
+def accept_registration(reg_id: int, registrations: RegistrationsDep, p: CanRegister) -> dict:
     """Put the registration in force (the previous one is superseded); 409 if rejected or superseded."""
-    return registrations.accept(rid, p.actor)
+    return registrations.accept(reg_id, p.actor)
 
 
-@router.post("/registrations/{rid}/reject", response_model=RegistrationOut, response_model_exclude_unset=True)
-def reject_registration(rid: int, registrations: RegistrationsDep, p: CanRegister) -> dict:
+@router.post("/registrations/{reg_id}/reject", response_model=RegistrationOut, response_model_exclude_unset=True)
+def reject_registration(reg_id: int, registrations: RegistrationsDep, p: CanRegister) -> dict:
     """Reject it (withdrawn if it was in force: ``active`` is left); 409 if already rejected."""
-    return registrations.reject(rid, p.actor)
+    return registrations.reject(reg_id, p.actor)
 
 
 @router.get("/registration", response_model=RegistrationOut, response_model_exclude_unset=True)

@@ -96,14 +96,14 @@ def test_405_names_the_methods_the_path_has(service):
 
 def test_every_answer_has_a_typed_schema(doc):
     """Every operation's success answer is a named model (or a typed list of them) in OpenAPI, so
-    clients see its shape; only 204s and the JPEG preview have no JSON body."""
+    clients see its shape; only 204s, the JPEG preview and the simulated patient's STL have no JSON body."""
     untyped = []
     for path, item in doc["paths"].items():
         for method, op in item.items():
             ok = {c: r for c, r in op["responses"].items() if c.startswith("2")}
             for code, r in ok.items():
                 content = r.get("content", {})
-                if code == "204" or "image/jpeg" in content:
+                if code == "204" or {"image/jpeg", "model/stl"} & set(content):
                     continue
                 schema = content.get("application/json", {}).get("schema", {})
                 extra = schema.get("additionalProperties")

@@ -35,8 +35,11 @@ class Mutation:
     setup: Callable[[Service], str]
     body: dict | None = None
     cleanup: Callable[[Service], None] = lambda svc: None
+    content: bytes | None = None  # a raw body (a file upload) instead of JSON
 
     def send(self, svc: Service, path: str, headers: dict):
+        if self.content is not None:
+            return svc.client.request(self.method, API + path, headers=headers, content=self.content)
         return svc.client.request(self.method, API + path, headers=headers, json=self.body)
 
 
@@ -49,6 +52,12 @@ def _pose_in_scratch(svc: Service) -> str:
 
 def _region(svc: Service) -> int:
     r = svc.post("/regions", json=FAR_REGION)
+    assert r.status_code == 201, r.text
+    return r.json()["id"]
+
+
+def _registration(svc: Service) -> int:
+    r = svc.post("/registrations", json=REGISTRATION)
     assert r.status_code == 201, r.text
     return r.json()["id"]
 
@@ -72,6 +81,19 @@ def _then(f, path: str):
 
 
 FAR_REGION = {"name": "far", "kind": "sphere", "params": {"centre": [0, 0, 9000], "radius": 1}}
+# A tetrahedron as an ASCII STL (a bone model), and a registration of four fiducials onto themselves.
+TETRA = [[0, 0, 0], [40, 0, 0], [0, 40, 0], [0, 0, 40]]
+TETRA_STL = (
+    "solid t\n"
+    + "".join(
+        "facet normal 0 0 0\nouter loop\n"
+        + "".join(f"vertex {x} {y} {z}\n" for x, y, z in (TETRA[i] for i in f))
+        + "endloop\nendfacet\n"
+        for f in ((0, 2, 1), (0, 1, 3), (0, 3, 2), (1, 2, 3))
+    )
+    + "endsolid t\n"
+).encode()
+REGISTRATION = {"model_fiducials": TETRA, "measured_fiducials": TETRA, "fle_mm": 0.2}
 STANDBY = Service.to_standby
 
 
@@ -120,7 +142,16 @@ MUTATIONS: dict[tuple[str, str], Mutation] = {
     ("DELETE", "/regions/{rid}"): Mutation(
         "regions", "DELETE", 204, lambda s: f"/regions/{_region(s)}", cleanup=_delete_all_regions
     ),
+    ("POST", "/models"): Mutation("register", "POST", 201, lambda s: "/models?filename=tetra.stl", content=TETRA_STL),
+    ("POST", "/registrations"): Mutation("register", "POST", 201, lambda s: "/registrations", REGISTRATION),
+    ("POST", "/registrations/{reg_id}/accept"): Mutation(
+        "register", "POST", 200, lambda s: f"/registrations/{_registration(s)}/accept"
+    ),
+    ("POST", "/registrations/{reg_id}/reject"): Mutation(
+        "register", "POST", 200, lambda s: f"/registrations/{_registration(s)}/reject"
+    ),
 }
+ADMIN_GETS = {"/sim/truth": "sim_truth"}  # GETs that need more than "read": their action
 
 
 def _run(svc: Service, m: Mutation, role: str, permissions_change: Callable[[], object] = lambda: None):
@@ -143,6 +174,13 @@ def svc(service) -> Service:
     service.state = {"scratch": service.new_session(), "solvable": service.new_session(simulated_poses(12))}
     r = service.post(f"/calibrations/{service.state['solvable']}/solve")
     assert r.status_code == 200, r.text
+    r = service.post("/models", params={"filename": "tetra.stl"}, content=TETRA_STL)
+    assert r.status_code == 201, r.text
+    service.state["model"] = r.json()["id"]
+    service.state["registration"] = _registration(service)
+    assert (
+        service.post(f"/registrations/{service.state['registration']}/accept").status_code == 200
+    )  # GET /registration
     return service
 
 
@@ -155,7 +193,8 @@ def test_every_mutating_route_is_in_the_matrix_and_every_action_is_exercised(svc
     assert routes == set(MUTATIONS), f"unmapped: {routes - set(MUTATIONS)}, stale: {set(MUTATIONS) - routes}"
     actions = {m.action for m in MUTATIONS.values()}
     assert actions <= set(PERMISSIONS)
-    assert actions == set(PERMISSIONS) - {"read"}, "every mutating action of the table has an endpoint"
+    # "read" and "sim_truth" (GET /sim/truth) are the actions of GETs.
+    assert actions == set(PERMISSIONS) - {"read", *ADMIN_GETS.values()}, "every mutating action has an endpoint"
 
 
 @pytest.mark.parametrize("role", ROLES)
@@ -174,7 +213,13 @@ def test_role_matrix(svc, endpoint, role):
 def _get_paths(svc: Service) -> list[str]:
     sid = svc.state["solvable"]
     rid = _region(svc)
-    values = {"sid": sid, "index": "0", "rid": str(rid)}
+    values = {
+        "sid": sid,
+        "index": "0",
+        "rid": str(rid),
+        "model_id": str(svc.state["model"]),
+        "reg_id": str(svc.state["registration"]),
+    }
     out = []
     for method, path in svc.operations():
         if method == "GET" and path != API + "/health":
@@ -190,7 +235,9 @@ def test_every_get_is_open_to_every_role_that_may_read(svc, role):
         assert len(paths) >= 15
         for path in paths:
             r = svc.client.get(path, headers=svc.auth(role))
-            assert r.status_code == 200, f"{role} GET {path}: {r.status_code} {r.text[:300]}"
+            action = ADMIN_GETS.get(path.removeprefix(API))
+            expected = 200 if action is None or role in PERMISSIONS[action] else 403
+            assert r.status_code == expected, f"{role} GET {path}: {r.status_code} {r.text[:300]}"
     finally:
         _delete_all_regions(svc)
 
@@ -229,7 +276,7 @@ def test_each_endpoint_checks_its_own_action(svc, action):
 
 # ------------------------------------------------------------------------------------- 401
 def _all_paths(svc: Service) -> list[tuple[str, str]]:
-    values = {"sid": EMPTY_SESSION, "index": "0", "rid": "1"}
+    values = {"sid": EMPTY_SESSION, "index": "0", "rid": "1", "model_id": "1", "reg_id": "1"}
     out = []
     for method, path in svc.operations():
         if path != API + "/health":
