@@ -12,13 +12,16 @@ import numpy as np
 import pytest
 
 from app.db import open_database
+from app.events import EventHub
 from app.services.bone_models import BoneModelService
+from app.services.regions import RegionService
 from app.services.registrations import RESTORED, RegistrationService
+from app.settings import Settings
 from app.supervisor import Supervisor
 from calib_core.anatomy.paired import transform_points
 from calib_core.anatomy.phantom import default_T_camera_model
 
-from .service_support import simulated_poses
+from .service_support import running_service, simulated_poses
 
 pytestmark = pytest.mark.usefixtures("restore")
 
@@ -321,26 +324,36 @@ def test_sim_truth_is_for_admins_and_the_patient_for_everyone(service):
 
 
 def test_the_registration_in_force_survives_a_restart(tmp_path):
-    """Stored first, then in force: a new service over the same database puts it in force again
-    (the start-up's ``restore``), audited as the system's."""
-    url = f"sqlite:///{tmp_path / 'r.sqlite3'}"
+    """Stored first, then in force: a service started over the database (its lifespan's
+    ``restore``) has it in force again, audited as the system's, and places the model-frame region."""
+    settings = Settings(data_dir=tmp_path, sim=True)
     T_true = default_T_camera_model()
     X = np.array([[0, 0, 0], [60, 0, 0], [0, 45, 0], [10, 20, 50], [-30, 10, 25]], float)
     body = {"model_fiducials": X.tolist(), "measured_fiducials": transform_points(T_true, X).tolist(), "fle_mm": 0.2}
-    db = open_database(url)
-    first = Supervisor()
-    regs = RegistrationService(db, robot_id="r", models=BoneModelService(db, robot_id="r"), supervisor=first)
+    db = open_database(settings.url)  # the service before the restart, without its devices
+    before = Supervisor()
+    regs = RegistrationService(
+        db, robot_id=settings.robot_id, models=BoneModelService(db, robot_id=settings.robot_id), supervisor=before
+    )
     rid = regs.create(body, "surgeon:a")["id"]
     regs.accept(rid, "surgeon:a")
+    sphere = {"centre": [5.0, 6.0, 7.0], "radius": 3.0}
+    RegionService(db, robot_id=settings.robot_id, supervisor=before, hub=EventHub()).create(
+        name="artery", kind="sphere", params=sphere, actor="surgeon:a", frame="model"
+    )
     db.close()
 
-    db = open_database(url)
-    second = Supervisor()
-    regs = RegistrationService(db, robot_id="r", models=BoneModelService(db, robot_id="r"), supervisor=second)
-    regs.restore()
-    assert second.registration is not None and second.registration.id == str(rid)
-    np.testing.assert_allclose(second.registration.T_camera_model, T_true, atol=1e-6)
-    assert regs.require_in_force()["id"] == rid
-    last = second.audit.entries()[-1]
-    assert (last["event"], last["actor"]) == ("registration_accepted", RESTORED)
-    db.close()
+    # Small body limits, to see the models' own (64 MiB by default) apply on /models only.
+    with running_service(tmp_path, max_upload_bytes=1024, max_model_bytes=4096) as svc:
+        junk = {"params": {"filename": "j.stl"}, "role": "surgeon"}
+        assert svc.post("/models", content=b"x" * 3000, **junk).status_code == 422  # over 1024: read
+        assert svc.post("/models", content=b"x" * 5000, **junk).status_code == 413
+        assert svc.post("/registrations", json={**body, "pad": "x" * 2000}).status_code == 413
+        assert svc.get("/registration").json()["id"] == rid
+        sup = svc.app.state.runtime.supervisor
+        assert sup.registration.id == str(rid)
+        np.testing.assert_allclose(sup.registration.T_camera_model, T_true, atol=1e-6)
+        assert [r["placed"] for r in svc.get("/regions").json()] == [True]
+        np.testing.assert_allclose(sup.regions[-1].centre, transform_points(T_true, [sphere["centre"]])[0], atol=1e-6)
+        restored = [e for e in svc.get("/audit").json()["entries"] if e["event"] == "registration_accepted"]
+        assert [e["actor"] for e in restored] == [RESTORED]
