@@ -124,7 +124,8 @@ class RegistrationService:
         X, Y = check_pairs(inputs.get("model_fiducials"), inputs.get("measured_fiducials"))
         n = len(X)
         excluded = _excluded(inputs.get("excluded"), n)
-        kept = [i for i in range(n) if i not in set(excluded)]
+        left_out = set(excluded)
+        kept = [i for i in range(n) if i not in left_out]
         names = inputs.get("fiducial_names")
         if names is not None:
             if len(names) != n:
