@@ -39,6 +39,8 @@ from calib_core.vision.measure import MeasurementError
 
 log = logging.getLogger("hybridcal")
 
+MIN_TOUCH_DEPTH_MM = 200.0  # the simulated pointer's tip: at least this far in front of the camera
+MAX_TOUCH_MM = 10_000.0  # and within this of it, per axis (the operating room)
 PIVOT_FRAME_INTERVAL_S = 0.1  # a real pointer pivoting: frames this far apart (a still one: all at once)
 
 
@@ -187,8 +189,13 @@ class PointerService:
                 raise NotFound("no simulated patient")
             camera_mm = transform_points(patient.T_camera_model, np.asarray(model_mm, float)[None])[0]
         point = np.asarray(camera_mm, dtype=float)
-        if not (np.all(np.isfinite(point)) and point.shape == (3,)):
-            raise InputError("the touched point must be 3 finite numbers (mm)")
+        if not (point.shape == (3,) and np.all(np.isfinite(point)) and np.all(np.abs(point) <= MAX_TOUCH_MM)):
+            raise InputError(f"the touched point must be 3 finite numbers within {MAX_TOUCH_MM:g} mm of the camera")
+        if point[2] < MIN_TOUCH_DEPTH_MM:
+            raise InputError(
+                f"the touched point is {point[2]:.0f} mm in front of the camera (camera frame z): the simulated "
+                f"pointer reaches {MIN_TOUCH_DEPTH_MM:g} mm or more"
+            )
         with self._measuring:
             T = sim.touch(point)
         return {"tip_camera_mm": sim.tip_camera_mm.tolist(), "T_camera_pointer": T.tolist(), "in_view": sim.in_view(T)}

@@ -68,8 +68,8 @@ def default_pointer_tool() -> PointerTool:
 class PivotResult:
     """A pivot calibration: ``tip_offset_mm`` (3,) pointer frame, ``pivot_camera_mm`` (3,) camera
     frame, ``rms_mm`` the RMS of ``residuals_mm`` (K,) = ``|R_i p_tip + t_i − p_pivot|`` per pose,
-    ``covariance`` (6, 6) of (tip offset, pivot) from the residuals (``s² (AᵀA)⁻¹``, s² the
-    residuals' variance per equation), ``spread_deg`` (:func:`rotation_spread_deg`)."""
+    ``covariance`` (6, 6) of (tip offset, pivot) from the residuals (their 3 × 3 covariance pooled
+    over the poses, :func:`pivot_calibration`), ``spread_deg`` (:func:`rotation_spread_deg`)."""
 
     tip_offset_mm: Array
     pivot_camera_mm: Array
@@ -146,8 +146,14 @@ def pivot_calibration(T_camera_pointer: ArrayLike, *, min_spread_deg: float = MI
     p_tip, p_pivot = x[:3], x[3:]
     r = (R @ p_tip + t - p_pivot).reshape(K, 3)
     dist = np.linalg.norm(r, axis=1)
-    s2 = float(np.sum(r**2)) / (3 * K - 6)
-    cov = s2 * np.linalg.inv(A.T @ A)
+    # The residual of a pose is its error at the tip, anisotropic (a rotation error moves the tip
+    # across the shaft, ~120 mm × the angle) and much alike from pose to pose: its covariance S
+    # pooled over the poses (3K − 6 degrees of freedom, K − 2 per axis) gives the least squares'
+    # covariance H⁻¹ (Σ A_iᵀ S A_i) H⁻¹, H = AᵀA (an iid s² would overstate it ~1.5×).
+    S = np.einsum("ki,kj->ij", r, r) / (K - 2)
+    Ai = A.reshape(K, 3, 6)
+    Hi = np.linalg.inv(A.T @ A)
+    cov = Hi @ np.einsum("kai,ab,kbj->ij", Ai, S, Ai) @ Hi
     return PivotResult(p_tip, p_pivot, float(np.sqrt(np.mean(dist**2))), dist, cov, spread)
 
 

@@ -79,7 +79,8 @@ def test_a_pointer_out_of_view_is_not_visible(service):
 
 def test_bad_input_and_the_simulated_patient(service):
     for body in ({}, {"touch_camera_mm": [1, 2]}, {"touch_camera_mm": [0, 0, 800], "touch_model_mm": [0, 0, 0]},
-                 {"touch_camera_mm": [0, "x", 800]}):  # fmt: skip
+                 {"touch_camera_mm": [0, "x", 800]}, {"touch_camera_mm": [0, 0, 0]},
+                 {"touch_camera_mm": [1e300, 0, 800]}):  # fmt: skip
         r = service.post("/sim/pointer", json=body)
         assert r.status_code == 422, (body, r.text)
     for path, body in (("/pointer/pivot", {"poses": 3}), ("/pointer/digitise", {"frames": 0}),
