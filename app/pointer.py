@@ -30,6 +30,7 @@ re-seated tip. Digitising with the nominal offset would be off by about this muc
 TOUCH_TILT_DEG = 30.0  # largest tilt of the board away from facing the camera when touching
 PIVOT_CONE_DEG = 25.0  # largest swing of the shaft about the pivot
 VISIBLE_MARGIN_PX = 20.0  # every corner this far inside both images counts as in view
+SHAFT_MARGIN_PX = 160.0  # the board held this far inside the images leaves room to tilt and pivot
 
 
 class _FreshNoiseRenderer(LiveRenderer):
@@ -86,22 +87,47 @@ class SimulatedPointer:
         dst = np.column_stack([d, np.cross(z, d), z])
         return dst @ src.T
 
+    def _margin_px(self, T: Array) -> float:
+        """The least distance (px) of the board's outer corners from the border of either image
+        (negative outside, −inf behind a camera)."""
+        X = self.tool.spec.points() @ T[:3, :3].T + T[:3, 3]
+        if (X[:, 2] <= 0).any() or (self.camera.to_right(X)[:, 2] <= 0).any():
+            return -np.inf
+        w, h = self.camera.image_size
+        worst = np.inf
+        for px in self.camera.project(X):
+            worst = min(worst, float(np.min(np.concatenate([px[:, 0], px[:, 1], w - 1 - px[:, 0], h - 1 - px[:, 1]]))))
+        return worst
+
+    def _shaft_angle(self, point: Array) -> float:
+        """The shaft's direction in the image (rad from straight down) for a tip at ``point``:
+        straight down (the board above the tip) unless that puts the board near the images'
+        border, then the nearest of eight directions that keeps it well inside (a surgeon holds the
+        pointer so that the camera sees it)."""
+        candidates = np.deg2rad([0.0, 45.0, -45.0, 90.0, -90.0, 135.0, -135.0, 180.0])
+        margins = [self._margin_px(self._placed(self._facing(point, a), point)) for a in candidates]
+        for a, m in zip(candidates, margins, strict=True):
+            if m >= SHAFT_MARGIN_PX:
+                return float(a)
+        return float(candidates[int(np.argmax(margins))])
+
     def _placed(self, R: Array, tip: Array) -> Array:
         """``T_camera_pointer`` with rotation ``R`` whose tip is at ``tip`` (camera frame)."""
         return se3.make_transform(R, tip - R @ self.tip_offset_mm)
 
     def pose_touching(self, point_camera_mm: Array, rng: np.random.Generator | None = None) -> Array:
         """A plausible pose with the tip on ``point_camera_mm``: the board facing the camera, the
-        shaft pointing down-ish (±35° in the image), tilted by up to :data:`TOUCH_TILT_DEG` about a
-        random axis through the tip. With ``rng`` None: untilted, the shaft straight down. A few
-        draws are tried for one that keeps every corner in both images (a point out of view
-        keeps its last draw: the board is then not seen)."""
+        shaft within ±35° in the image of :meth:`_shaft_angle`'s direction (down, where the board
+        stays in view), tilted by up to :data:`TOUCH_TILT_DEG` about a random axis through the tip.
+        With ``rng`` None: untilted, the shaft along that direction. A few draws are tried for one
+        that keeps every corner in both images (a point out of view keeps its last draw: the board
+        is then not seen)."""
         p = np.asarray(point_camera_mm, dtype=float)
         if rng is None:
-            return self._placed(self._facing(p, 0.0), p)
-        T = None
+            return self._placed(self._facing(p, self._shaft_angle(p)), p)
+        T, base = None, self._shaft_angle(p)
         for _ in range(8):
-            R0 = self._facing(p, np.deg2rad(rng.uniform(-35.0, 35.0)))
+            R0 = self._facing(p, base + np.deg2rad(rng.uniform(-35.0, 35.0)))
             axis_angle = rng.uniform(0, 2 * np.pi)
             tilt = np.deg2rad(TOUCH_TILT_DEG) * np.sqrt(rng.uniform())  # uniform over the tilt disc
             w = tilt * (np.cos(axis_angle) * R0[:, 0] + np.sin(axis_angle) * R0[:, 1])
@@ -124,7 +150,7 @@ class SimulatedPointer:
         swing angles up to the cone's), turned ±10° about itself, the board facing the camera."""
         rng = self.rng if rng is None else rng
         p = np.asarray(pivot_point, dtype=float)
-        R0 = self._facing(p, 0.0)
+        R0 = self._facing(p, self._shaft_angle(p))
         shaft = R0 @ (self.tip_offset_mm / np.linalg.norm(self.tip_offset_mm))
         a = np.cross(shaft, R0[:, 2])
         a /= np.linalg.norm(a)
