@@ -214,13 +214,14 @@ def measure_pointer(camera: StereoCamera, left: np.ndarray, right: np.ndarray, s
     return PointerPose(T, m.pose_covariance, rms, len(m.ids))
 
 
-FRAME_CORRELATION = 0.8
+FRAME_CORRELATION = 0.5
 """Share of one frame's tip error that frames of a still pointer have in common. The corners'
-errors come mostly from the board's pose in the images (sub-pixel bias of small squares,
-blur), not from the sensor's fresh noise, so averaging frames shrinks the error far less than
-``1/√n``: measured on renders at 800 mm (benchmarks/bench_pointer.py), 8 frames take the tip's
-RMS error from ≈ 0.17 to ≈ 0.15 mm. The covariance of an average of ``n`` frames is
-``Σ₁ (ρ + (1 − ρ)/n)``."""
+errors come largely from the board's pose in the images (sub-pixel bias of small squares seen
+at a slant, blur), not only from the sensor's fresh noise, so averaging frames shrinks the error
+far less than ``1/√n``: measured on renders at 800 mm (benchmarks/results/pointer.md), 8 frames
+take the tip's RMS error from 0.17 to 0.12 mm (ρ ≈ 0.4). The covariance of an average of ``n``
+frames is ``Σ₁ (ρ + (1 − ρ)/n)``, Σ₁ one frame's propagated covariance (calibrated: a mean
+Mahalanobis² of 3.0 for single frames)."""
 
 
 @dataclass(frozen=True)
