@@ -545,7 +545,8 @@ class PointerOut(Out):
     tip_offset_mm: list[float] | None
     pivot_rms_mm: float | None
     tip_camera_mm: list[float] | None
-    reason: str
+    T_camera_pointer: Matrix4 | None  # the board's pose measured in that frame (pointer frame → camera)
+    reason: str  # why the board is not tracked ("" when it is)
     simulated: bool
     tool: PointerToolOut
 

@@ -87,13 +87,14 @@ class PointerService:
 
     # ------------------------------------------------------------------------ actions
     def status(self) -> dict:
-        """``GET /pointer``: whether one frame shows the board now, and the tip there if calibrated."""
-        tracked, reason, tip = False, "", None
+        """``GET /pointer``: whether one frame shows the board now, its measured pose, and the tip
+        there if calibrated."""
+        tracked, reason, tip, T = False, "", None, None
         with self._measuring:
             try:
                 left, right = next(self._pairs(1))
                 pose = measure_pointer(self.camera, left, right, self.tool.spec)
-                tracked = True
+                tracked, T = True, pose.T_camera_pointer.tolist()
                 if self.calibration is not None:
                     tip = tip_in_camera(pose.T_camera_pointer, self.calibration.tip_offset_mm).point.tolist()
             except (MeasurementError, CameraUnavailable) as exc:
@@ -105,6 +106,7 @@ class PointerService:
             "tip_offset_mm": None if cal is None else cal.tip_offset_mm.tolist(),
             "pivot_rms_mm": None if cal is None else cal.rms_mm,
             "tip_camera_mm": tip,
+            "T_camera_pointer": T,
             "reason": reason,
             "simulated": self.simulated is not None,
             "tool": self.tool.to_json(),

@@ -61,6 +61,8 @@ def test_pivot_then_touch_and_digitise_close_to_the_truth(service):
     # The tip reported with the state is where the pointer is.
     state = svc.get("/pointer").json()
     assert state["tracked"] and np.linalg.norm(np.asarray(state["tip_camera_mm"]) - _sim(svc).tip_camera_mm) < 1.0
+    T = np.asarray(state["T_camera_pointer"])
+    assert np.allclose(T[:3, :3] @ cal["tip_offset_mm"] + T[:3, 3], state["tip_camera_mm"])
 
 
 def test_a_pointer_out_of_view_is_not_visible(service):
