@@ -218,10 +218,12 @@ FRAME_CORRELATION = 0.5
 """Share of one frame's tip error that frames of a still pointer have in common. The corners'
 errors come largely from the board's pose in the images (sub-pixel bias of small squares seen
 at a slant, blur), not only from the sensor's fresh noise, so averaging frames shrinks the error
-far less than ``1/√n``: measured on renders at 800 mm (benchmarks/results/pointer.md), 8 frames
-take the tip's RMS error from 0.17 to 0.12 mm (ρ ≈ 0.4). The covariance of an average of ``n``
-frames is ``Σ₁ (ρ + (1 − ρ)/n)``, Σ₁ one frame's propagated covariance (calibrated: a mean
-Mahalanobis² of 3.0 for single frames)."""
+far less than ``1/√n``. Measured on renders at 800 mm (benchmarks/bench_pointer.py, 40 touches,
+the true tip offset), 8 frames took the tip's RMS error from 0.17 to 0.12 mm in one set of
+touches (ρ ≈ 0.4) and from 0.18 to 0.16 mm in another (ρ ≈ 0.8, one steep view's error
+dominating); 0.5 leaves the 8-frame covariance calibrated to within ~20 % in both (mean
+Mahalanobis² 3.6 against 3 in benchmarks/results/pointer.md). The covariance of an average of
+``n`` frames is ``Σ₁ (ρ + (1 − ρ)/n)``, Σ₁ one frame's propagated covariance."""
 
 
 @dataclass(frozen=True)
