@@ -61,6 +61,8 @@ def test_pivot_then_touch_and_digitise_close_to_the_truth(service):
     # The tip reported with the state is where the pointer is.
     state = svc.get("/pointer").json()
     assert state["tracked"] and np.linalg.norm(np.asarray(state["tip_camera_mm"]) - _sim(svc).tip_camera_mm) < 1.0
+    T = np.asarray(state["T_camera_pointer"])
+    assert np.allclose(T[:3, :3] @ cal["tip_offset_mm"] + T[:3, 3], state["tip_camera_mm"])
 
 
 def test_a_pointer_out_of_view_is_not_visible(service):
@@ -79,7 +81,8 @@ def test_a_pointer_out_of_view_is_not_visible(service):
 
 def test_bad_input_and_the_simulated_patient(service):
     for body in ({}, {"touch_camera_mm": [1, 2]}, {"touch_camera_mm": [0, 0, 800], "touch_model_mm": [0, 0, 0]},
-                 {"touch_camera_mm": [0, "x", 800]}):  # fmt: skip
+                 {"touch_camera_mm": [0, "x", 800]}, {"touch_camera_mm": [0, 0, 0]},
+                 {"touch_camera_mm": [1e300, 0, 800]}):  # fmt: skip
         r = service.post("/sim/pointer", json=body)
         assert r.status_code == 422, (body, r.text)
     for path, body in (("/pointer/pivot", {"poses": 3}), ("/pointer/digitise", {"frames": 0}),
