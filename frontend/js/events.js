@@ -4,6 +4,7 @@ import { loadAuditSoon } from "./audit.js";
 import { refreshMode, refreshModeSoon, showMode, showTool } from "./banner.js";
 import { refreshPoses, refreshPosesSoon, showCaptureState } from "./capture.js";
 import { $, notify } from "./dom.js";
+import { refreshInForce as refreshRegistrationInForce } from "./registration.js";
 import { drawConvergence, loadResult, startSolveView } from "./solve.js";
 import { S } from "./state.js";
 
@@ -42,6 +43,9 @@ function onEvent(ev) {
       if (S.tab === "audit") loadAuditSoon();
       break;
     case "tool": showTool(ev); break;
+    case "registration": // accepted or rejected here or by another tool: the in-force line follows
+      if (ev.change !== "created") refreshRegistrationInForce();
+      break;
     case "capture":
       if (ev.session === S.session) showCaptureState(ev);
       break;
