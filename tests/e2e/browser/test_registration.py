@@ -35,8 +35,9 @@ def sign_in(page, live_service, role: str, expect) -> None:
 
 def real_errors(errors: list[str]) -> list[str]:
     """Console errors but the browser's own line for an answer the page handles: 404 (no
-    registration in force yet) and 409 (the simulated pointer's board out of view, placed again)."""
-    return [e for e in errors if not re.search(r"Failed to load resource: .* status of (404|409)", e)]
+    registration in force yet), 409 (the simulated pointer's board out of view, placed again) and
+    422 (the broken mesh the test uploads, refused with its reason)."""
+    return [e for e in errors if not re.search(r"Failed to load resource: .* status of (404|409|422)", e)]
 
 
 def _mm(text: str) -> float:
@@ -56,11 +57,13 @@ class Walked:
     checks: int  # check points digitised
 
 
-def walk_registration(page, live_service, expect) -> Walked:
-    """The registration step through the page, signed in as admin: simulated patient, pivot,
-    fiducials and check points digitised, register, exclude the worst fiducial, re-fit, accept."""
-    sign_in(page, live_service, "admin", expect)
-    page.click(".tab[data-tab='registration']")
+def walk_registration(page, live_service, expect, *, signed_in: bool = False) -> Walked:
+    """The registration step through the page as admin (signed in first unless ``signed_in``, with
+    the tab open): simulated patient, pivot, fiducials and check points digitised, register,
+    exclude the worst fiducial, re-fit, accept."""
+    if not signed_in:
+        sign_in(page, live_service, "admin", expect)
+        page.click(".tab[data-tab='registration']")
     with live_service.api("admin") as api:
         plan = api.get("/sim/patient").json()
     n = len(plan["fiducials_model"])
@@ -101,8 +104,27 @@ def walk_registration(page, live_service, expect) -> Walked:
     return Walked(plan, first_id, refit_id, worst, checks)
 
 
+def _file(name: str, data: bytes, mime: str = "application/octet-stream") -> dict:
+    return {"name": name, "mimeType": mime, "buffer": data}
+
+
 def test_register_the_simulated_patient_exclude_refit_accept(live_service, page, expect, console_errors):
-    w = walk_registration(page, live_service, expect)
+    # Files first, as a user without the simulator would load them: a point file fills the plan;
+    # a malformed one and an unreadable mesh are refused with their reason in the page.
+    sign_in(page, live_service, "admin", expect)
+    page.click(".tab[data-tab='registration']")
+    good = b'{"points": [[0, 0, 0], [40, 0, 0], [0, 40, 0], [0, 0, 40]], "names": ["a", "b", "c", "d"]}'
+    page.set_input_files("#fiducials-file", _file("fiducials.json", good, "application/json"))
+    expect(page.locator("#plan-info")).to_contain_text("4 fiducials")
+    expect(page.locator("#fiducial-table tbody tr td:first-child")).to_have_text(["a", "b", "c", "d"])
+    bad = b'{"points": [[0, 0, 0], [1, 2]]}'
+    page.set_input_files("#targets-file", _file("targets.json", bad, "application/json"))
+    expect(page.locator("#notice")).to_contain_text("targets.json: points[1] must be three finite numbers")
+    page.set_input_files("#model-file", _file("broken.stl", b"solid nothing here"))
+    expect(page.locator("#notice")).to_contain_text("model:")
+    expect(page.locator("#model-info")).to_have_text("no model loaded")
+
+    w = walk_registration(page, live_service, expect, signed_in=True)
     assert w.refit_id != w.first_id
     assert w.checks >= min(len(w.plan["check_points_model"]), 2), page.locator("#notice").text_content()
     expect(page.locator("#reg-stepper li.done")).to_have_count(5)
