@@ -7,7 +7,7 @@
 // not by clicking in the 3D scene.
 import { api, ApiError } from "./api.js";
 import { $, $$, fmtMm, guarded, notify, setText } from "./dom.js";
-import { S, may } from "./state.js";
+import { S, may, whoMay } from "./state.js";
 
 // The step's own state (model, plan, what is digitised, the last fit); the page's shared S keeps
 // only what other modules read.
@@ -482,7 +482,10 @@ export function updateRegistrationControls() {
   set("#digitise-surface", busy || !R.model, "load the bone model first");
   set("#clear-surface", busy || !R.surface.length);
   set("#digitise-checks", busy || !R.checks.some((c) => !c.measured), "no check point left to digitise");
-  for (const b of $$("#fiducial-table button.digitise")) if (reg) b.disabled = busy;
+  for (const b of $$("#fiducial-table button.digitise")) { // rows drawn after the role's pass
+    b.disabled = !reg || busy;
+    b.title = reg ? "" : `needs the role ${whoMay("pointer")}`;
+  }
   set("#register", busy || R.fiducials.length < 3 || digitised < R.fiducials.length,
     `digitise every fiducial first (${digitised} of ${R.fiducials.length})`);
   const same = r && [...R.excluded].sort().join() === [...(r.excluded || [])].sort().join();

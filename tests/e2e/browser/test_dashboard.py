@@ -179,6 +179,17 @@ def test_controls_follow_the_role(live_service, page, expect, role):
         expect(page.locator("#solve")).to_be_disabled()
     else:
         expect(new_session).to_be_enabled()
+    # The registration step: models, fits and decisions are the surgeon's and the admin's; the
+    # pointer also the technician's.
+    page.click(".tab[data-tab='registration']")
+    for sel in ("#sim-patient", "#model-file", "#reg-accept"):
+        expect(page.locator(sel)).to_be_disabled()
+        expect(page.locator(sel)).to_have_attribute("title", re.compile("needs the role admin or surgeon"))
+    pivot = page.locator("#pivot")
+    if role == "observer":
+        expect(pivot).to_be_disabled()
+    else:
+        expect(pivot).to_be_enabled()
 
 
 def test_a_wrong_token_is_refused_with_a_reason(live_service, page, expect):
