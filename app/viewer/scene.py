@@ -420,7 +420,8 @@ class Viewer:
         """Show a registration (``payload``: ``POST /registrations``' answer, see
         :func:`~.geometry.registration_drawing`) with its bone mesh (``vertices`` (V, 3) mm,
         ``faces`` (F, 3), model frame; None: no mesh) in the camera frame, replacing any earlier
-        one, and turn the browsers' cameras to it. Raises ValueError (nothing changed) for a
+        one; the browsers' cameras turn to it when it is the first shown or its bone is another
+        (not at a re-fit of the same one). Raises ValueError (nothing changed) for a
         payload it cannot draw."""
         d = registration_drawing(payload, vertices, faces)  # raises here, before anything is removed
         if label is None:
@@ -428,10 +429,11 @@ class Viewer:
         sc = self.server.scene
         f32 = lambda a: (np.asarray(a) * MM).astype(np.float32)  # noqa: E731 - mm to scene metres
         with self._lock, self.server.atomic():
+            first = self._registration is None
             self._remove_registration_nodes()
             self._registration = (str(label), d)
             h: dict[str, Any] = {}
-            self._place_bone(d, vertices, faces)
+            new_view = self._place_bone(d, vertices, faces) or first
             h["measured"] = sc.add_point_cloud(
                 "/camera/registration/measured",
                 f32(d.fiducials_measured),
@@ -517,15 +519,16 @@ class Viewer:
                     )
             self._registration_handles = h
             self.gui_registration.content = registration_markdown(str(label), payload, d)
-            self._look(*self._registration_view(d), initial=True)
+            if new_view:  # a first registration or another bone: the cameras turn to it (not at each re-fit)
+                self._look(*self._registration_view(d), initial=True)
 
-    def _place_bone(self, d: RegistrationDrawing, vertices: Array | None, faces: Array | None) -> None:
+    def _place_bone(self, d: RegistrationDrawing, vertices: Array | None, faces: Array | None) -> bool:
         """The bone mesh in its model frame under ``/camera/registration_bone``, posed at
         ``T_camera_model``: a re-fit or an accept of the same model moves the frame; only a
-        different model sends its mesh (50 000 triangles) again."""
+        different model sends its mesh (50 000 triangles) again. True if it was sent."""
         if vertices is None:
             self._remove_bone()
-            return
+            return False
         V, F = np.asarray(vertices, dtype=float), np.asarray(faces)
         bone = self._bone
         if bone is None or not (np.array_equal(bone[0], V) and np.array_equal(bone[1], F)):
@@ -542,8 +545,12 @@ class Viewer:
                 side="double",
             )
             bone = self._bone = (V.copy(), F.copy(), frame, mesh)
+            sent = True
+        else:
+            sent = False
         T = d.T_camera_model
         bone[2].wxyz, bone[2].position = wxyz(T[:3, :3]), T[:3, 3] * MM
+        return sent
 
     def _remove_bone(self) -> None:
         if self._bone is not None:

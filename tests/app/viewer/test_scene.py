@@ -368,9 +368,11 @@ def test_show_registration_draws_the_bone_and_its_errors_and_clear_removes_them(
         assert clean.node("/camera/registration_bone/mesh") is not None
         # Another fit of the same model moves the bone's frame; the mesh is not sent again.
         mesh = clean.node("/camera/registration_bone/mesh")
+        look_before = np.array(viewer.server.initial_camera.look_at)
         moved = _payload(patient, fle_mm=0.3, seed=4)
         viewer.show_registration(moved, V, F)
         assert clean.node("/camera/registration_bone/mesh") is mesh
+        np.testing.assert_array_equal(viewer.server.initial_camera.look_at, look_before)  # the view is left
         np.testing.assert_allclose(_placed_bone(clean), _homogeneous(np.asarray(moved["T_camera_model"]), V), atol=1e-3)
     finally:
         viewer.clear_registration()
