@@ -161,10 +161,15 @@ class Runtime:
         return self.supervisor.takeover(actor=actor, reason=reason)
 
     def release_handles(self, *, actor: str) -> Outcome:
-        """The surgeon lets go of the handles: ``tele_surgical`` holds in ``standby``."""
+        """The surgeon lets go of the handles: ``tele_surgical`` holds in ``standby``.
+
+        The event comes first: let go first, and a tick in between would see tele-surgical
+        without handles and release them itself, in the supervisor's name, not the surgeon's
+        (the robot stops at the transition either way)."""
+        outcome = self.supervisor.handle(Event.HANDLES_RELEASED, actor=actor)
         self.hardware.handles.engaged = False
         self.supervisor.observe_handles(False)
-        return self.supervisor.handle(Event.HANDLES_RELEASED, actor=actor)
+        return outcome
 
     @property
     def calibration(self) -> CalibrationInForce | None:

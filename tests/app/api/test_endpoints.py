@@ -184,6 +184,44 @@ def test_takeover_and_release(service):
     service.to_standby()
 
 
+class _HandlesTickedOnLetGo:
+    """The simulated handles, with the supervisor ticking the moment they are let go: the worst
+    interleaving of the tick thread with a ``POST /mode/release`` (it happened on a busy CI machine)."""
+
+    def __init__(self, handles, supervisor) -> None:
+        self._handles, self._supervisor = handles, supervisor
+
+    def heartbeat(self):
+        return self._handles.heartbeat()
+
+    @property
+    def engaged(self) -> bool:
+        return self._handles.engaged
+
+    @engaged.setter
+    def engaged(self, value: bool) -> None:
+        self._handles.engaged = value
+        if not value:  # what the tick loop does: read the heartbeat, then tick
+            self._supervisor.observe_handles(*self.heartbeat())
+            self._supervisor.tick()
+
+
+def test_a_release_is_the_surgeons_even_when_a_tick_runs_in_between(service, restore):
+    rt = service.app.state.runtime
+    before = service.get("/audit").json()["total"]
+    assert service.post("/mode/takeover", role="surgeon").json()["mode"] == "tele_surgical"
+    real = rt.hardware.handles
+    rt.hardware.handles = _HandlesTickedOnLetGo(real, rt.supervisor)
+    try:
+        r = service.post("/mode/release", role="surgeon")
+    finally:
+        rt.hardware.handles = real
+    assert r.status_code == 200 and r.json()["mode"] == "standby"
+    entries = service.get("/audit", params={"offset": before}).json()["entries"]
+    released = [e for e in entries if e["event"] == "handles_released" and e["from"] == "tele_surgical"]
+    assert [e["actor"] for e in released] == [service.actor("surgeon")], entries
+
+
 def test_mode_graph_is_the_complete_state_table(service):
     body = service.get("/mode/graph").json()
     table = body["table"]

@@ -90,13 +90,11 @@ def test_serves_on_the_loopback_port_it_was_given(running):
         check_port_free("127.0.0.1", running.port)
 
 
-def test_loop_keeps_up_its_30_hz(running):
-    # A rate over 2 s, not a timing micro-benchmark: the loop's target is 30 Hz, the 20 Hz
-    # is judged in benchmarks/bench_viewer.py; 15 Hz here leaves room for a noisy 2-core machine.
-    start, t0 = running.viewer.frames, time.monotonic()
-    time.sleep(2.0)
-    rate = (running.viewer.frames - start) / (time.monotonic() - t0)
-    assert rate >= 15.0, f"viewer loop at {rate:.1f} Hz"
+def test_the_loop_keeps_drawing_without_errors(running):
+    # Progress, not a rate: the loop's 30 Hz (the 20 Hz) is judged in benchmarks/bench_viewer.py,
+    # not here, where a shared 2-core machine may run it at any speed.
+    start = running.viewer.frames
+    wait_for(lambda: running.viewer.frames >= start + 10, timeout_s=30, what="ten more viewer frames")
     assert running.viewer.errors == 0
 
 
