@@ -526,8 +526,10 @@ class Supervisor:
     def tick(self) -> list[Outcome]:
         """Periodic re-check: heartbeat, tracking freshness, risk level, the active guards."""
         out: list[Outcome] = []
-        g = self.guard_values(entering=False)
+        # The mode before the guards: guards computed before a takeover must not be read as the
+        # handles of the tele-surgical mode that began after them (they would release the surgeon).
         mode = self._mode
+        g = self.guard_values(entering=False)
         if mode is Mode.TELE_SURGICAL and not g["handles_present"]:
             beating = g["heartbeat_age_s"] is not None and g["heartbeat_age_s"] <= self.config.heartbeat_timeout_s
             ev = Event.HANDLES_RELEASED if beating else Event.HEARTBEAT_LOST

@@ -127,45 +127,61 @@ def test_many_threads_no_estop_lost_and_the_chain_verifies():
 # ================================================================================ slow guards
 
 
-class SlowGuards(Supervisor):
-    """Guard values that take ``delay`` seconds (as many large meshes would)."""
+class GatedGuards(Supervisor):
+    """Guard values that are not returned until the test opens the gate (as many large meshes would
+    take long): a snapshot of the start of the computation, whose length is the test's, not the
+    machine's."""
 
-    delay = 0.3
+    gate: threading.Event
+    inside: threading.Event
 
     def guard_values(self, *, entering: bool) -> dict:
-        time.sleep(self.delay)
-        return super().guard_values(entering=entering)
+        values = super().guard_values(entering=entering)
+        if threading.current_thread().name == "slow-guards":
+            self.inside.set()
+            assert self.gate.wait(30), "the test never opened the gate"
+        return values
 
 
-def _inside_guard_computation(call):
-    """Run ``call`` in a thread; return once that thread is inside the (slow) guard computation."""
-    t = threading.Thread(target=call)
+def _returns_while_the_guards_are_computed(rig: Rig, slow_call, quick_call):
+    """Start ``slow_call`` in a thread and wait until it is inside the guard computation; then
+    ``quick_call`` must return while that computation is still blocked (it would wait forever
+    for a lock the computation held). Returns (quick's outcome, slow's outcome)."""
+    rig.sup.gate, rig.sup.inside = threading.Event(), threading.Event()
+    slow: dict = {}
+    t = threading.Thread(target=lambda: slow.setdefault("out", slow_call()), name="slow-guards")
     t.start()
-    time.sleep(0.05)  # well inside the 0.3 s sleep
-    return t
+    assert rig.sup.inside.wait(30), "the slow call never reached its guards"
+    quick: dict = {}
+    q = threading.Thread(target=lambda: quick.setdefault("out", quick_call()))
+    q.start()
+    q.join(10)  # generous: the call is microseconds; what fails here is a wait on the gate
+    done_while_blocked = not q.is_alive()
+    rig.sup.gate.set()
+    t.join(30)
+    q.join(30)
+    assert done_while_blocked, "the call waited for the guard computation"
+    return quick["out"], slow["out"]
 
 
 def test_estop_and_takeover_are_not_delayed_by_a_slow_guard():
-    rig = Rig(cls=SlowGuards)
-    rig.sup.delay = 0.3
-    results = {}
-    t = _inside_guard_computation(lambda: results.setdefault("request", rig.sup.request("active")))
-    t0 = time.perf_counter()
-    out = rig.sup.estop(actor="nurse")
-    dt_estop = time.perf_counter() - t0
-    assert out.mode is Mode.FAULT and rig.sup.mode is Mode.FAULT
-    t.join()
+    rig = Rig(cls=GatedGuards)
+    out, request = _returns_while_the_guards_are_computed(
+        rig, lambda: rig.sup.request("active"), lambda: rig.sup.estop(actor="nurse")
+    )
+    assert out.mode is Mode.FAULT
     # The request whose guards were computed before the e-stop is applied after it: in fault, rejected.
-    assert results["request"].accepted is False and rig.sup.mode is Mode.FAULT
+    assert request.accepted is False and rig.sup.mode is Mode.FAULT
     rig.sup.reset()
-    t = _inside_guard_computation(rig.sup.tick)
-    t0 = time.perf_counter()
-    out = rig.sup.takeover()
-    dt_takeover = time.perf_counter() - t0
-    t.join()
-    assert out.mode is Mode.TELE_SURGICAL
-    print(f"\nslow guard 300 ms: estop returned in {dt_estop * 1e3:.3f} ms, takeover in {dt_takeover * 1e3:.3f} ms")
-    assert dt_estop < 0.03 and dt_takeover < 0.03  # < 10 % of the guard time (generous for a loaded CI box)
+
+    def engage_and_take_over():
+        rig.handles(True)
+        return rig.sup.takeover()
+
+    out, _ = _returns_while_the_guards_are_computed(rig, rig.sup.tick, engage_and_take_over)
+    # The tick's guards predate the takeover (no handles then): it must not read them as the
+    # handles of the tele-surgical mode that began after them and release the surgeon.
+    assert out.mode is Mode.TELE_SURGICAL and rig.sup.mode is Mode.TELE_SURGICAL, rig.sup.status()
 
 
 def test_estop_is_not_delayed_by_many_large_meshes():
@@ -196,8 +212,9 @@ def test_estop_is_not_delayed_by_many_large_meshes():
     dt = time.perf_counter() - t0
     t.join()
     assert out.mode is Mode.FAULT and results["out"].accepted is False
+    # The e-stop came first although the request's guards were being computed (it is rejected in
+    # fault); how long the e-stop took is the supervisor benchmark's, not a test's.
     print(f"\nguard values with 10 × 20 480-face meshes: {guard_s * 1e3:.0f} ms; estop returned in {dt * 1e3:.2f} ms")
-    assert dt < 0.1 * guard_s
 
 
 # ======================================================= TOCTOU: guards judged in the applied state
