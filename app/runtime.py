@@ -421,16 +421,23 @@ class Runtime:
         st = sup.status()
         now_wall, now = time.time(), sup.clock()
 
-        def wall(t: float) -> str:  # a supervisor time as the wall clock's, ISO
-            return datetime.fromtimestamp(now_wall - (now - t), UTC).isoformat()
+        def wall(t: float, taken: float | None = None) -> str:  # ISO; the wall time taken then if any
+            return datetime.fromtimestamp(now_wall - (now - t) if taken is None else taken, UTC).isoformat()
 
         return {
             "mode": st["mode"],
-            "since": wall(st["since"]),
+            "since": wall(st["since"], st["since_wall"]),
             "reason": st["reason"],
             "allowed": st["allowed"],
             "held": st["held"],
             "hold_reason": st["hold_reason"],
-            "alarms": [{**a, "time": wall(a["time"]), "first_time": wall(a["first_time"])} for a in st["alarms"]],
+            "alarms": [
+                {
+                    **{k: v for k, v in a.items() if k not in ("wall_time", "first_wall_time")},
+                    "time": wall(a["time"], a["wall_time"]),
+                    "first_time": wall(a["first_time"], a["first_wall_time"]),
+                }
+                for a in st["alarms"]
+            ],
             "handles_engaged": bool(self.hardware.handles.engaged),
         }

@@ -121,10 +121,14 @@ class Alarm:
     acknowledged: bool = False
     count: int = 1  # occurrences since it was first raised (unacknowledged)
     first_time: float | None = None  # the first occurrence (None: ``time``)
+    wall_time: float | None = None  # ``time`` on the wall clock (Unix s), taken when it happened
+    first_wall_time: float | None = None
 
     def __post_init__(self):
         if self.first_time is None:
             self.first_time = self.time
+        if self.first_wall_time is None:
+            self.first_wall_time = self.wall_time
 
 
 @dataclass(frozen=True)
@@ -178,6 +182,9 @@ class Supervisor:
         self._lock = threading.Lock()
         self._mode = Mode.STANDBY  # never wakes up active: a new supervisor starts in standby
         self._since = clock()
+        # The wall-clock time of ``_since``, taken then: converting later (wall now − (clock now −
+        # since)) jitters wherever the clock is not the wall's (stepped time runs slower when busy).
+        self._since_wall = wall_clock()
         self._reason = "started"
         self.alarms: list[Alarm] = []
         # Observations (each replaced whole, so a reader sees an old or a new value, never half).
@@ -366,6 +373,7 @@ class Supervisor:
         return {
             "mode": self._mode.value,
             "since": self._since,
+            "since_wall": self._since_wall,
             "reason": self._reason,
             "allowed": self.allowed(),
             "held": self._held,
@@ -442,7 +450,7 @@ class Supervisor:
         before = self._mode
         rule = TABLE[before, event]
         failed = [g for g in rule.guards if not guards.get(g, False)]
-        now = self.clock()
+        now, wall = self.clock(), self.wall_clock()
         if rule.kind == "reject":
             accepted, after, why = False, before, rule.reason
         elif rule.kind == "transition" and failed:
@@ -465,9 +473,9 @@ class Supervisor:
         elif held and not self._held:  # a hold begins
             alarm = rule.alarm
         if alarm:
-            self._raise_alarm(alarm, now, why)
+            self._raise_alarm(alarm, now, why, wall)
         if changed:
-            self._mode, self._since, self._reason = after, now, why
+            self._mode, self._since, self._since_wall, self._reason = after, now, wall, why
         if changed or held != self._held:
             self._held, self._hold_reason = held, (why if held else None)
             self._version += 1
@@ -478,7 +486,7 @@ class Supervisor:
                 except Exception:  # the change stands whatever a listener does
                     log.exception("listener %r failed on %s", listener, change)
         self.audit.append(
-            time=datetime.fromtimestamp(self.wall_clock(), UTC).isoformat(),
+            time=datetime.fromtimestamp(wall, UTC).isoformat(),
             clock=now,
             actor=actor,
             event=event.value,
@@ -489,17 +497,17 @@ class Supervisor:
         )
         return Outcome(accepted, after, before, why, guards)
 
-    def _raise_alarm(self, name: str, now: float, why: str) -> None:
+    def _raise_alarm(self, name: str, now: float, why: str, wall: float | None = None) -> None:
         """Raise alarm ``name`` (lock held): an unacknowledged one of that kind counts the new
         occurrence and moves to the end; acknowledged ones of that kind are dropped (the audit keeps
         them), so the list holds at most one line per kind."""
         for i, a in enumerate(self.alarms):
             if a.name == name and not a.acknowledged:
-                a.count, a.time, a.reason = a.count + 1, now, why
+                a.count, a.time, a.wall_time, a.reason = a.count + 1, now, wall, why
                 self.alarms.append(self.alarms.pop(i))
                 return
         priority = "high" if name in HIGH_PRIORITY_ALARMS else "medium"
-        self.alarms = [a for a in self.alarms if a.name != name] + [Alarm(name, priority, now, why)]
+        self.alarms = [a for a in self.alarms if a.name != name] + [Alarm(name, priority, now, why, wall_time=wall)]
 
     def _log_only(self, event_label: str, actor: str, why: str) -> Outcome:
         """Log a request that is not an event of the table (unknown target, ``fault``) as refused."""
