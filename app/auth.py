@@ -34,6 +34,7 @@ PERMISSIONS: dict[str, frozenset[str]] = {
     "view": frozenset(ROLES),  # what the shared 3D scene shows (the selected pose)
     "register": frozenset({"surgeon", "admin"}),  # bone models, registrations of the anatomy and their decision
     "sim_truth": frozenset({"admin"}),  # the simulator's ground truth (GET /sim/truth, --sim only)
+    "pointer": frozenset({"surgeon", "technician", "admin"}),  # pivot-calibrate and digitise with the pointer
 }
 
 

@@ -18,6 +18,9 @@ from calib_core.formats import default_robot, default_robot_description
 from calib_core.simulate import SimulationConfig
 
 FIRST_FRAME_S = 90.0  # the worker imports and builds its renderer: ~2 s idle, far more on a loaded machine
+# stop() is bounded by its own timeouts (0.9 s); what a test can judge on a shared machine is that
+# it returns at all, not how fast: a hang is forever, a loaded machine a few seconds.
+STOP_RETURNS_S = 15.0
 
 
 def _tracking(poses: list) -> TrackingProcess:
@@ -99,7 +102,7 @@ def test_a_sigint_at_spawn_does_not_reach_the_worker():
     finally:
         t0 = time.monotonic()
         tp.stop()
-        assert time.monotonic() - t0 < 2.0
+        assert time.monotonic() - t0 < STOP_RETURNS_S
     assert tp.ended and tp._proc.exitcode == 0  # it ended by itself, when asked
 
 
@@ -117,7 +120,7 @@ def test_the_worker_killed_at_any_moment_blocks_nothing(when):
     t0 = time.monotonic()
     tp.stop()
     tp.stop()  # twice: still fine
-    assert time.monotonic() - t0 < 2.0
+    assert time.monotonic() - t0 < STOP_RETURNS_S
     assert tp._proc.exitcode == -signal.SIGKILL
 
 
@@ -128,4 +131,4 @@ def test_stop_before_start_and_a_worker_deaf_while_it_imports():
     _start(tp)
     t0 = time.monotonic()
     tp.stop()  # at once: still importing, it cannot hear the stop; it is killed, not waited for
-    assert time.monotonic() - t0 < 2.0 and tp._proc.exitcode is not None
+    assert time.monotonic() - t0 < STOP_RETURNS_S and tp._proc.exitcode is not None

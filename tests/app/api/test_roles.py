@@ -80,6 +80,12 @@ def _then(f, path: str):
     return setup
 
 
+def _pointer_calibrated(svc: Service) -> None:
+    if not svc.get("/pointer").json()["calibrated"]:
+        r = svc.post("/pointer/pivot", json={"poses": 4})
+        assert r.status_code == 200, r.text
+
+
 FAR_REGION = {"name": "far", "kind": "sphere", "params": {"centre": [0, 0, 9000], "radius": 1}}
 # A tetrahedron as an ASCII STL (a bone model), and a registration of four fiducials onto themselves.
 TETRA = [[0, 0, 0], [40, 0, 0], [0, 40, 0], [0, 0, 40]]
@@ -149,6 +155,14 @@ MUTATIONS: dict[tuple[str, str], Mutation] = {
     ),
     ("POST", "/registrations/{reg_id}/reject"): Mutation(
         "register", "POST", 200, lambda s: f"/registrations/{_registration(s)}/reject"
+    ),
+    ("POST", "/pointer/pivot"): Mutation("pointer", "POST", 200, lambda s: "/pointer/pivot", {"poses": 4}),
+    # Digitising needs a pivot calibration (made by the pivot's own role runs, or here as admin).
+    ("POST", "/pointer/digitise"): Mutation(
+        "pointer", "POST", 200, _then(_pointer_calibrated, "/pointer/digitise"), {"frames": 1}
+    ),
+    ("POST", "/sim/pointer"): Mutation(
+        "pointer", "POST", 200, lambda s: "/sim/pointer", {"touch_camera_mm": [0.0, 0.0, 800.0]}
     ),
 }
 ADMIN_GETS = {"/sim/truth": "sim_truth"}  # GETs that need more than "read": their action
