@@ -54,7 +54,7 @@ test: $(STAMP) $(BROWSER)
 
 # Property tests with new random examples (the suite itself draws the same ones on every run).
 explore: $(STAMP)
-	HYBRIDCAL_HYPOTHESIS_PROFILE=explore $(BIN)/python -m pytest tests/app/supervisor
+	HYBRIDCAL_HYPOTHESIS_PROFILE=explore $(BIN)/python -m pytest tests/app/supervisor tests/app/api/test_fuzz.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check . && $(BIN)/ruff format --check .

@@ -18,6 +18,8 @@ own) and stopped at the end of the module.
 
 from __future__ import annotations
 
+import os
+
 import pytest
 import schemathesis
 from hypothesis import HealthCheck, Phase, settings
@@ -33,6 +35,9 @@ from app.db import open_database
 from app.main import create_app
 from app.settings import Settings
 
+# Requests per operation: 5 in the suite (60 operations, ~0.1 s a request with the simulator
+# running: the module is a fifth of the suite's time at 8), many more under ``make explore``.
+EXAMPLES = 40 if os.environ.get("HYBRIDCAL_HYPOTHESIS_PROFILE") == "explore" else 5
 EXCLUDED = [status_code_conformance, positive_data_acceptance, unsupported_method, allow_header_conformance]
 
 schema = schemathesis.openapi.from_dict(
@@ -58,7 +63,7 @@ def fuzzed(tmp_path_factory):
 
 @schema.parametrize()
 @settings(
-    max_examples=8,
+    max_examples=EXAMPLES,
     deadline=None,
     database=None,
     phases=[Phase.explicit, Phase.generate],  # no shrinking: a failure is reported as found, with its curl
