@@ -35,3 +35,15 @@ class ConvergenceError(HybridCalError):
     """The solver did not reach a usable solution."""
 
     exit_code = 4
+
+
+class OutOfReachError(ReachError):
+    """A target the serial arm cannot reach at all (too far, too near, with the asked tool axis)."""
+
+
+class JointLimitError(ReachError):
+    """A target the arm reaches only with a joint outside its limits."""
+
+
+class ApproachError(ReachError):
+    """A position the arm reaches, but not with the asked tool axis (a 5-axis arm cannot point anywhere)."""
