@@ -111,13 +111,14 @@ class Filtered:
     reason: str = ""
 
 
-def region_state(region: Region, p: ArrayLike) -> RegionState:
-    """Signed distance and outward normal of ``region`` at ``p`` (3,), camera frame.
+def region_state(region: Region, p: ArrayLike, distance: float | None = None) -> RegionState:
+    """Signed distance and outward normal of ``region`` at ``p`` (3,), camera frame (``distance``:
+    the region's distance at ``p`` when the caller has it already).
 
     The normal is ``(p − nearest_point(p)) / d`` (outward on both sides, as ``d`` changes sign);
     on the surface itself, where that is 0/0, a central difference of the distance."""
     p = np.asarray(p, dtype=float)
-    d = float(region.distance(p))
+    d = float(region.distance(p)) if distance is None else float(distance)
     if abs(d) > 1e-9:
         n = (p - region.nearest_point(p)) / d
         norm = float(np.linalg.norm(n))
@@ -200,13 +201,29 @@ class VelocityFilter:
             raise InputError(f"the tick dt = {dt} s must be positive and at most 1/η = {1 / cfg.eta_per_s:g} s")
         s = cfg.max_speed_mm_s if speed_limit_mm_s is None else min(float(speed_limit_mm_s), cfg.max_speed_mm_s)
         s = max(s, 0.0)
-        states = self.states(p)
-        nearest = min(states, key=lambda st: st.distance_mm, default=None)
-        dist = nearest.distance_mm if nearest else float("inf")
+        # Every region's distance (one query each); normals (a second query) for the near ones only.
+        dists = [float(r.distance(p)) for r in self.regions]
+        i_min = int(np.argmin(dists)) if dists else -1
+        dist = dists[i_min] if dists else float("inf")
         power = dist >= cfg.d_safe_mm - cfg.check_tol_mm
         # Only regions that could bind: beyond d_safe + s/η, |v| ≤ s already keeps the damper.
         reach = cfg.d_safe_mm + s / cfg.eta_per_s + 1e-9
-        near = [(r, st) for r, st in zip(self.regions, states, strict=True) if st.distance_mm < reach]
+        near = [(r, region_state(r, p, d)) for r, d in zip(self.regions, dists, strict=True) if d < reach]
+        nearest_name = self.regions[i_min].name if dists else None
+        if not near and stroke is None:  # only the speed ball: its projection is a scaling
+            speed = float(np.linalg.norm(v_d))
+            v = v_d * (s / speed) if speed > s else v_d.copy()
+            free = speed <= s
+            return Filtered(
+                velocity=v,
+                status="free" if free else "constrained",
+                active=(),
+                stroke_limited=False,
+                speed_limited=not free,
+                nearest=nearest_name,
+                distance_mm=dist,
+                power_enabled=power,
+            )
         rhs = np.array([-cfg.eta_per_s * (st.distance_mm - cfg.d_safe_mm) for _, st in near])
         rhs = np.minimum(rhs, min(cfg.recover_mm_s, 0.5 * s))  # inside the margin: a bounded retreat
         N = np.array([st.normal for _, st in near]).reshape(-1, 3)
@@ -239,7 +256,7 @@ class VelocityFilter:
         if speed > s:
             v = v * (s / speed)
         v = self._checked_step(p, v, dt, near)
-        free = bool(np.allclose(v, v_d, rtol=0, atol=1e-9 * max(1.0, s)))
+        free = float(np.max(np.abs(v - v_d))) <= 1e-9 * max(1.0, s)
         held = not free and not np.any(v)
         if held and not reason:
             reason = "held at the margin"
@@ -259,7 +276,7 @@ class VelocityFilter:
             active=active,
             stroke_limited=stroke_limited,
             speed_limited=bool(np.linalg.norm(v_d) > s + 1e-9),
-            nearest=nearest.name if nearest else None,
+            nearest=nearest_name,
             distance_mm=dist,
             power_enabled=power,
             reason=reason,
