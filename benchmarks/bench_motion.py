@@ -216,8 +216,9 @@ def main(argv: list[str] | None = None) -> int:
         "## 1. CPU per constraint solve",
         "",
         "Baseline: the plain signed-distance queries of every region at the same position (what the supervisor's "
-        "clearance already costs); filter: `VelocityFilter.filter` (distances and normals, the QP over the near "
-        "regions, the exact step check).",
+        "clearance already costs); filter: `VelocityFilter.filter` (bounding-sphere bounds of every region, exact "
+        "distances where a bound is within the dampers' reach, normals of the near ones, the QP, the exact step "
+        "check).",
         "",
         common.md_table(
             [
@@ -234,9 +235,10 @@ def main(argv: list[str] | None = None) -> int:
             rows,
         ),
         "",
-        "The filter's cost over the baseline is the normals (`nearest_point`, a second query per region) and the "
-        "QP, whose size is the near regions only: far regions cannot bind (|v| ≤ s keeps their dampers), so a "
-        "scene's distant regions cost their distance queries and nothing more.",
+        "Far regions cannot bind (|v| ≤ s keeps their dampers), so the QP holds only the near ones, and a region "
+        "whose bounding sphere is already beyond the reach gets no exact query: the filter can cost less than the "
+        "plain distance queries. Its fixed cost (the QP, a few dozen numpy calls) is what the 1-region row shows; "
+        "the exact queries of the regions within reach (a mesh's closest points and winding number) are the rest.",
         "",
         "## 2. Inverse kinematics and placement",
         "",

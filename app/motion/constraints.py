@@ -40,9 +40,11 @@ would: a constraint met to 1e-3 is not met), in microseconds, deterministically,
 start or settings to tune, and says "infeasible" instead of returning a near-feasible point.
 
 Regions far enough away cannot bind (``|v| ≤ s`` already keeps ``n·v ≥ −s ≥ −η (d − d_safe)`` for
-``d ≥ d_safe + s/η``): only the near ones enter the QP, so its size does not grow with a scene's
-distant regions; their distances are still computed every tick (the geometry is
-:mod:`app.supervisor.regions`, used here, not reimplemented).
+``d ≥ d_safe + s/η``): only the near ones enter the QP, and a region whose bounding sphere
+(:func:`bounding_sphere`, computed once) is already beyond that reach gets no exact distance query
+at all (``|p − c| − R`` bounds its signed distance from below), so a scene's distant regions, even
+meshes, cost one vectorised norm per tick. The geometry is :mod:`app.supervisor.regions`, used
+here, not reimplemented.
 """
 
 from __future__ import annotations
@@ -53,7 +55,7 @@ import numpy as np
 import quadprog
 from numpy.typing import ArrayLike
 
-from app.supervisor.regions import Region
+from app.supervisor.regions import Box, Capsule, Region, Sphere
 from calib_core.errors import InputError
 from calib_core.triglide import Triglide
 
@@ -105,8 +107,8 @@ class Filtered:
     active: tuple[str, ...]  # regions whose damper binds (the constraint the UI shows)
     stroke_limited: bool
     speed_limited: bool
-    nearest: str | None  # the nearest region, its signed distance (inf without regions)
-    distance_mm: float
+    nearest: str | None  # the nearest region (None without regions)
+    distance_mm: float  # its signed distance (exact within the dampers' reach, else a lower bound ≥ it)
     power_enabled: bool  # the tool's power: only outside the margin
     reason: str = ""
 
@@ -127,6 +129,21 @@ def region_state(region: Region, p: ArrayLike, distance: float | None = None) ->
     h = 1e-4
     g = np.array([region.distance(p + h * e) - region.distance(p - h * e) for e in np.eye(3)]) / (2 * h)
     return RegionState(region.name, d, g / max(float(np.linalg.norm(g)), 1e-300))
+
+
+def bounding_sphere(region: Region) -> tuple[Array, float]:
+    """A sphere ``(centre (3,), radius)`` containing ``region`` (mm, camera frame): outside it,
+    ``|p − centre| − radius`` is a lower bound of the region's signed distance."""
+    if isinstance(region, Sphere):
+        return np.asarray(region.centre, float), float(region.radius)
+    if isinstance(region, Box):
+        return np.asarray(region.centre, float), float(np.linalg.norm(region.half_extents))
+    if isinstance(region, Capsule):
+        a, b = np.asarray(region.a, float), np.asarray(region.b, float)
+        return 0.5 * (a + b), 0.5 * float(np.linalg.norm(b - a)) + float(region.radius)
+    V = np.asarray(region.vertices, float)
+    c = 0.5 * (V.min(axis=0) + V.max(axis=0))
+    return c, float(np.max(np.linalg.norm(V - c, axis=1)))
 
 
 def stroke_rate(
@@ -158,6 +175,11 @@ class VelocityFilter:
     def __init__(self, regions: list[Region], config: ConstraintConfig | None = None):
         self.regions = list(regions)
         self.config = config or ConstraintConfig()
+        # Bounding spheres, once: |p − c| − R is a lower bound of a region's signed distance, so a
+        # region whose bound is beyond the dampers' reach needs no exact query this tick.
+        spheres = [bounding_sphere(r) for r in self.regions]
+        self._centres = np.array([c for c, _ in spheres]).reshape(-1, 3)
+        self._radii = np.array([r for _, r in spheres])
 
     def states(self, p: ArrayLike) -> list[RegionState]:
         """Every region's signed distance and normal at ``p`` (3,)."""
@@ -201,15 +223,22 @@ class VelocityFilter:
             raise InputError(f"the tick dt = {dt} s must be positive and at most 1/η = {1 / cfg.eta_per_s:g} s")
         s = cfg.max_speed_mm_s if speed_limit_mm_s is None else min(float(speed_limit_mm_s), cfg.max_speed_mm_s)
         s = max(s, 0.0)
-        # Every region's distance (one query each); normals (a second query) for the near ones only.
-        dists = [float(r.distance(p)) for r in self.regions]
-        i_min = int(np.argmin(dists)) if dists else -1
-        dist = dists[i_min] if dists else float("inf")
-        power = dist >= cfg.d_safe_mm - cfg.check_tol_mm
         # Only regions that could bind: beyond d_safe + s/η, |v| ≤ s already keeps the damper.
         reach = cfg.d_safe_mm + s / cfg.eta_per_s + 1e-9
-        near = [(r, region_state(r, p, d)) for r, d in zip(self.regions, dists, strict=True) if d < reach]
-        nearest_name = self.regions[i_min].name if dists else None
+        # Exact distances where the bounding sphere's lower bound is within reach (or for the
+        # nearest bound, so the nearest region is always named); normals for the near ones only.
+        bounds = np.linalg.norm(self._centres - p, axis=1) - self._radii
+        exact = bounds < reach
+        if len(bounds):
+            exact[int(np.argmin(bounds))] = True
+        dists = np.where(exact, np.inf, bounds)  # the far ones keep their (≥ reach) lower bound
+        for i in np.flatnonzero(exact):
+            dists[i] = float(self.regions[i].distance(p))
+        i_min = int(np.argmin(dists)) if len(dists) else -1
+        dist = float(dists[i_min]) if len(dists) else float("inf")
+        power = dist >= cfg.d_safe_mm - cfg.check_tol_mm
+        near = [(self.regions[i], region_state(self.regions[i], p, dists[i])) for i in np.flatnonzero(dists < reach)]
+        nearest_name = self.regions[i_min].name if len(dists) else None
         if not near and stroke is None:  # only the speed ball: its projection is a scaling
             speed = float(np.linalg.norm(v_d))
             v = v_d * (s / speed) if speed > s else v_d.copy()

@@ -14,7 +14,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from app.motion.constraints import ConstraintConfig, StrokeRate, VelocityFilter, region_state, stroke_rate
+from app.motion.constraints import (
+    ConstraintConfig,
+    StrokeRate,
+    VelocityFilter,
+    bounding_sphere,
+    region_state,
+    stroke_rate,
+)
 from app.supervisor.regions import Box, Capsule, Mesh, Sphere, icosphere
 from calib_core.errors import InputError
 from calib_core.formats import default_robot
@@ -172,3 +179,12 @@ def test_a_concave_corner_is_held_by_the_exact_step_check():
         out = f.filter(p, np.array([-40.0, 0.0, 0.0]), DT)
         p = p + out.velocity * DT
         assert L.distance(p) >= CFG.d_safe_mm - 1e-6
+
+
+def test_bounding_spheres_bound_every_region_distance_from_below():
+    """The filter skips the exact query of a region whose bound is out of reach: the bound must hold."""
+    pts = np.random.default_rng(5).uniform(-120, 120, (300, 3))
+    for r in REGIONS:
+        c, R = bounding_sphere(r)
+        for p in pts:
+            assert r.distance(p) >= np.linalg.norm(p - c) - R - 1e-9
