@@ -1,9 +1,10 @@
 """Benchmark of the motion cores: the forbidden-region velocity filter per tick, and the IK.
 
-1. CPU per constraint solve (``VelocityFilter.filter``: every region's distance and normal, the
-   near ones' dampers, the speed box and cuts, one quadprog QP, the exact step check) with 1, 10
-   and 100 regions (a mix of spheres, oriented boxes, capsules and 80-triangle meshes, 5–150 mm
-   around the tool, a quarter of them within reach of the dampers), median and p99, against the
+1. CPU per constraint solve (``VelocityFilter.filter``: bounding-sphere bounds, exact distances
+   within the dampers' reach, the near ones' normals and dampers, the speed box and cuts, one
+   quadprog QP, the exact step check) with 1, 10 and 100 regions (a mix of spheres, oriented boxes,
+   capsules and 80-triangle meshes, centres 20–150 mm around the origin, the tool 15–40 mm from one
+   of them, outside every margin), median and p99, against the
    baseline measured in the same run on the same positions: the plain signed-distance queries
    (``region.distance(p)`` for every region, what the supervisor's clearance costs today).
 2. IK: ``solve_ik`` on targets made by forward kinematics (nominal and identified-like arms), and

@@ -150,7 +150,7 @@ def _closed_form_seeds(
         by_approach = [("approach azimuth", psi_a), ("approach azimuth reversed", psi_a + np.pi)]
         if approach_first:  # the tool axis decides the arm's plane; the target is met in it
             yaws = by_approach
-        elif abs(_wrap(2 * (psi_a - psi0))) > 1e-3:  # not the same plane (mod π)
+        elif abs(_wrap(2 * (psi_a - psi0))) > 0.04:  # not the same plane (mod π), beyond an offset's tilt
             # Near the base axis the target's azimuth says little (an identified arm's offsets
             # decide): the approach's own azimuth seeds two more branches.
             yaws += by_approach
@@ -228,6 +228,7 @@ def _refine(
     w_p, w_d = (1.0, 1e4) if approach_first else (1e4, 1.0)  # the merit's weights: priority first
     radius = 0.3  # rad: a trust region, so far seeds (clamped, unreachable) cannot fling the arm about
     best_q, best_merit, dq = q.copy(), np.inf, np.zeros(len(_FREE))
+    history: list[float] = []
     it = 0
     for it in range(1, max_iterations + 1):
         T, J = _fk_and_jacobian(arm, q)
@@ -243,6 +244,11 @@ def _refine(
             q[_FREE] += dq * min(1.0, radius / max(float(np.max(np.abs(dq))), 1e-300))
             continue
         best_q, best_merit = q.copy(), merit
+        history.append(merit)
+        # Stalled: under 10 % better over the last 5 accepted steps (converged on a residual, or
+        # creeping along a near-singular branch that does not reach: not worth 60 iterations).
+        if len(history) > 5 and history[-1] > 0.9 * history[-6]:
+            break
         J = J[:, _FREE]
         Jx = J[:3] - se3.hat(x) @ J[3:]
         Jz = -se3.hat(z) @ J[3:]
