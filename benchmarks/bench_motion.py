@@ -196,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
         for r in filt
     ]
     ik_rows = [
-        [k, v["n"], f"{v['median_ms']:.2f}", f"{v.get('p99_ms', float('nan')):.2f}", v.get("segments", "–")]
+        [k, v["n"], f"{v['median_ms']:.2f}", (f"{v['p99_ms']:.2f}" if "p99_ms" in v else "–"), v.get("segments", "–")]
         for k, v in ik.items()
     ]
     md = [
