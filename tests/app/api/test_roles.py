@@ -150,14 +150,6 @@ MUTATIONS: dict[tuple[str, str], Mutation] = {
     ("DELETE", "/regions/{rid}"): Mutation(
         "regions", "DELETE", 204, lambda s: f"/regions/{_region(s)}", cleanup=_delete_all_regions
     ),
-    ("POST", "/pointer/pivot"): Mutation("pointer", "POST", 200, lambda s: "/pointer/pivot", {"poses": 4}),
-    # Digitising needs a pivot calibration (made by the pivot's own role runs, or here as admin).
-    ("POST", "/pointer/digitise"): Mutation(
-        "pointer", "POST", 200, _then(_pointer_calibrated, "/pointer/digitise"), {"frames": 1}
-    ),
-    ("POST", "/sim/pointer"): Mutation(
-        "pointer", "POST", 200, lambda s: "/sim/pointer", {"touch_camera_mm": [0.0, 0.0, 800.0]}
-    ),
     ("POST", "/models"): Mutation("register", "POST", 201, lambda s: "/models?filename=tetra.stl", content=TETRA_STL),
     ("POST", "/registrations"): Mutation("register", "POST", 201, lambda s: "/registrations", REGISTRATION),
     ("POST", "/registrations/{reg_id}/accept"): Mutation(
@@ -165,6 +157,14 @@ MUTATIONS: dict[tuple[str, str], Mutation] = {
     ),
     ("POST", "/registrations/{reg_id}/reject"): Mutation(
         "register", "POST", 200, lambda s: f"/registrations/{_registration(s)}/reject"
+    ),
+    ("POST", "/pointer/pivot"): Mutation("pointer", "POST", 200, lambda s: "/pointer/pivot", {"poses": 4}),
+    # Digitising needs a pivot calibration (made by the pivot's own role runs, or here as admin).
+    ("POST", "/pointer/digitise"): Mutation(
+        "pointer", "POST", 200, _then(_pointer_calibrated, "/pointer/digitise"), {"frames": 1}
+    ),
+    ("POST", "/sim/pointer"): Mutation(
+        "pointer", "POST", 200, lambda s: "/sim/pointer", {"touch_camera_mm": [0.0, 0.0, 800.0]}
     ),
 }
 ADMIN_GETS = {"/sim/truth": "sim_truth"}  # GETs that need more than "read": their action
