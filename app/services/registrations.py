@@ -17,6 +17,8 @@ with the actor. Answers are JSON-ready dicts (mm, ISO times) in the shapes of :m
 
 from __future__ import annotations
 
+import hashlib
+import json
 import threading
 from typing import Any
 
@@ -63,6 +65,21 @@ def registration_json(r: RegistrationRow) -> dict:
         "decided_at": None if r.decided_at is None else r.decided_at.isoformat(),
         "decided_by": r.decided_by,
     }
+
+
+def audit_summary(answer: dict) -> str:
+    """What the audit chain records of a registration put in force: FRE, FLE, the predicted TRE
+    per target, the check points' RMS, and the SHA-256 of the stored answer (canonical JSON), so
+    that the numbers in the database can be checked against the chain later."""
+    digest = hashlib.sha256(json.dumps(answer, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+    tre = ", ".join(f"{name} {mm:.3f}" for name, mm in answer.get("predicted_tre_mm", {}).items())
+    check = answer.get("check_rms_mm")
+    parts = [f"FRE {answer['fre_mm']:.3f} mm", f"FLE {answer['fle_mm']:.3f} mm"]
+    if tre:
+        parts.append(f"predicted TRE {tre} mm")
+    if check is not None:
+        parts.append(f"check points RMS {check:.3f} mm")
+    return "; ".join(parts) + f"; sha256 {digest}"
 
 
 def _check_points(cp: dict, T: np.ndarray) -> tuple[list[dict], float]:
@@ -273,8 +290,9 @@ class RegistrationService:
                     previous.state = "superseded"
                 row.state, row.decided_at, row.decided_by = "accepted", now, actor
                 T = np.asarray(row.answer["T_camera_model"], float)
+                summary = audit_summary(row.answer)
                 answer = registration_json(row)
-            self.supervisor.set_registration(RegistrationInForce(T, str(rid)), actor=actor)
+            self.supervisor.set_registration(RegistrationInForce(T, str(rid), summary), actor=actor)
         self._publish("accepted", rid, "accepted")
         return answer
 
@@ -300,5 +318,5 @@ class RegistrationService:
             row = self._accepted(s)
             if row is None:
                 return
-            rid, T = row.id, np.asarray(row.answer["T_camera_model"], float)
-        self.supervisor.set_registration(RegistrationInForce(T, str(rid)), actor=RESTORED)
+            rid, T, summary = row.id, np.asarray(row.answer["T_camera_model"], float), audit_summary(row.answer)
+        self.supervisor.set_registration(RegistrationInForce(T, str(rid), summary), actor=RESTORED)

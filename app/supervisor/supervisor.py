@@ -116,6 +116,7 @@ class RegistrationInForce:
 
     T_camera_model: np.ndarray  # (4, 4): model (CT) frame → camera frame, mm
     id: str = ""
+    summary: str = ""  # what the audit entry records of it (its numbers and a digest of the stored answer)
 
 
 @dataclass
@@ -295,7 +296,10 @@ class Supervisor:
         if registration is None:
             what = "" if previous is None else f"registration {previous.id} "
             return self.handle(Event.REGISTRATION_WITHDRAWN, actor=actor, reason=f"{what}withdrawn")
-        return self.handle(Event.REGISTRATION_ACCEPTED, actor=actor, reason=f"registration {registration.id} in force")
+        summary = f" ({registration.summary})" if registration.summary else ""
+        return self.handle(
+            Event.REGISTRATION_ACCEPTED, actor=actor, reason=f"registration {registration.id} in force{summary}"
+        )
 
     def set_calibration(self, calibration: CalibrationInForce | None, *, actor: str = "system") -> Outcome:
         """Put a calibration in force (None withdraws it: the active mode, if any, is left)."""

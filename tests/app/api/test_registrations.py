@@ -8,10 +8,13 @@ decisions (audited), model-frame regions placed by the registration in force, an
 
 from __future__ import annotations
 
+import hashlib
+import json
+
 import numpy as np
 import pytest
 
-from app.db import open_database
+from app.db import RegistrationRow, open_database
 from app.events import EventHub
 from app.services.bone_models import BoneModelService
 from app.services.regions import RegionService
@@ -247,6 +250,13 @@ def test_accept_reject_supersede_audit_and_roles(service):
         ("registration_withdrawn", service.actor("surgeon"), True),
     ]
     assert service.get("/audit").json()["verification"]["ok"] is True
+    # The chain holds what was accepted: its numbers and the digest of the answer as stored.
+    first = next(e for e in _audit_since(service, total) if e["event"] == "registration_accepted")
+    stored = service.app.state.registrations.db
+    with stored.session() as s:
+        answer = s.get(RegistrationRow, a["id"]).answer
+    digest = hashlib.sha256(json.dumps(answer, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+    assert f"FRE {a['fre_mm']:.3f} mm" in first["reason"] and f"sha256 {digest}" in first["reason"], first
 
 
 @pytest.fixture(scope="module")
