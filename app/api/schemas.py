@@ -209,6 +209,15 @@ class CheckPointsIn(Strict):
     names: Annotated[list[Label], Field(max_length=MAX_CHECK_POINTS)] | None = None
 
 
+class CommonErrorIn(Strict):
+    """An error every measured fiducial shares, ``y_i += R_i δ``, ``δ ~ N(0, Σ_δ)``: a tracked
+    pointer's tip offset (``POST /pointer/digitise`` gives ``R_camera_pointer`` per point and
+    ``tip_offset_covariance_mm2``). With it, ``measured_covariances`` are the camera's part only."""
+
+    rotations: Annotated[list[Mat3], Field(max_length=MAX_FIDUCIALS)]  # one per fiducial, camera ← pointer
+    covariance_mm2: Mat3  # Σ_δ, pointer frame
+
+
 class RegistrationIn(Strict):
     """``POST /registrations`` (contract §9): fiducials paired by index (model frame / camera
     frame, mm), optionally weighted, refined on a bone surface, with targets and check points.
@@ -225,6 +234,7 @@ class RegistrationIn(Strict):
     targets: Annotated[dict[Label, Vec3], Field(max_length=MAX_TARGETS)] | None = None  # model frame
     check_points: CheckPointsIn | None = None
     fle_mm: Positive | None = None
+    common_error: CommonErrorIn | None = None  # the pointer's shared tip-offset error
 
 
 class ErrorOut(BaseModel):
@@ -721,9 +731,15 @@ class PivotOut(Out):
 
 class DigitiseOut(Out):
     point_camera_mm: list[float]
-    covariance_mm2: list[list[float]]
+    covariance_mm2: list[list[float]]  # everything: the camera's part and the tip offset's
     n_frames: int
     tool_rms_mm: float
+    # For a registration (its common_error): the camera's part alone, the pointer's orientation,
+    # and the tip offset's covariance (pointer frame), shared by every point of one pivot calibration.
+    measurement_covariance_mm2: list[list[float]]
+    R_camera_pointer: list[list[float]]
+    tip_offset_covariance_mm2: list[list[float]]
+    pivot_calibrated_at: str | None
 
 
 class SimPointerOut(Out):

@@ -174,6 +174,12 @@ class PointerService:
             "covariance_mm2": d.covariance.tolist(),
             "n_frames": d.n_frames,
             "tool_rms_mm": d.tool_rms_mm,
+            # The tip offset's error is shared by every point of this pivot calibration: for a
+            # registration, the camera's part per point and the shared part once (common_error).
+            "measurement_covariance_mm2": d.measurement_covariance.tolist(),
+            "R_camera_pointer": d.R_camera_pointer.tolist(),
+            "tip_offset_covariance_mm2": np.asarray(cal.tip_offset_covariance, float).tolist(),
+            "pivot_calibrated_at": None if self.calibrated_at is None else self.calibrated_at.isoformat(),
         }
 
     def sim_touch(self, *, camera_mm=None, model_mm=None) -> dict:

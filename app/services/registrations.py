@@ -152,6 +152,12 @@ class RegistrationService:
         C = inputs.get("measured_covariances")
         if C is not None:
             C = check_covariances(C, n, "measured_covariances")[kept]
+        common = inputs.get("common_error")
+        if common is not None:
+            R = np.asarray(common.get("rotations"), dtype=float)
+            if R.shape != (n, 3, 3):
+                raise InputError(f"common_error: expected {n} rotations (one per fiducial), got shape {R.shape}")
+            common = (R[kept], common.get("covariance_mm2"))
         model_id, mesh_in = inputs.get("model_id"), inputs.get("mesh")
         if model_id is not None and mesh_in is not None:
             raise InputError("give the bone model as model_id or as an inline mesh, not both")
@@ -175,6 +181,7 @@ class RegistrationService:
             mesh=index,
             surface_points=S,
             names=None if names is None else [names[i] for i in kept],
+            common_error=common,
         )
         T = reg.T_camera_model
         out = reg.to_json()

@@ -162,3 +162,25 @@ def unweighted_pose_covariance(T: ArrayLike, X: ArrayLike, covariances: ArrayLik
     M = np.einsum("nki,nkl,nlj->ij", A, np.asarray(covariances, float), A)
     H0i = np.linalg.inv(H0)
     return H0i @ M @ H0i
+
+
+def common_error_pose_covariance(
+    T: ArrayLike, X: ArrayLike, rotations: ArrayLike, offset_covariance: ArrayLike, covariances: ArrayLike | None = None
+) -> Array:
+    """Pose covariance (6, 6) added by an error every measured point shares: ``y_i += R_i δ`` with
+    one ``δ ~ N(0, Σ_δ)`` for the whole set, such as a tracked pointer's tip-offset error from its
+    pivot calibration (``R_i`` the pointer's orientation when it touched point ``i``).
+
+    Unlike the per-point noise it does not average out over the fiducials: with similar ``R_i`` it
+    is nearly a common translation, which moves the whole registration. The fit's perturbation is
+    ``ε = H⁻¹ Σ A_iᵀ W_i (e_i + R_i δ)``, so the term is ``H⁻¹ G Σ_δ Gᵀ H⁻¹`` with
+    ``G = Σ A_iᵀ W_i R_i`` (6, 3); ``W_i = Σ_i⁻¹`` for the weighted fit (``covariances`` (N, 3, 3)),
+    ``I`` for the unweighted one. ``X`` (N, 3) model points, ``rotations`` (N, 3, 3), mm.
+    """
+    A = point_jacobian(transform_points(T, X))  # (N, 3, 6)
+    R = np.asarray(rotations, dtype=float)
+    WA = A if covariances is None else np.linalg.inv(np.asarray(covariances, dtype=float)) @ A
+    H = np.einsum("nki,nkj->ij", A, WA)
+    G = np.einsum("nki,nkj->ij", WA, R)  # Σ A_iᵀ W_i R_i (W symmetric)
+    Hi = np.linalg.inv(H)
+    return Hi @ G @ np.asarray(offset_covariance, dtype=float) @ G.T @ Hi

@@ -229,13 +229,19 @@ Mahalanobis² 3.6 against 3 in benchmarks/results/pointer.md). The covariance of
 @dataclass(frozen=True)
 class DigitisedPoint:
     """The tip from ``n_frames`` frames: ``point`` (3,) camera frame, mm, its ``covariance`` (3, 3)
-    mm², ``tool_rms_mm`` the boards' mean fit RMS, and the ``poses`` measured."""
+    mm² (everything: the camera's part and the tip offset's), ``tool_rms_mm`` the boards' mean fit
+    RMS, and the ``poses`` measured. ``measurement_covariance`` is the camera's part alone and
+    ``R_camera_pointer`` the pointer's mean orientation: the tip offset's error ``R δ`` is shared
+    by every point digitised with one pivot calibration, so a registration takes it apart
+    (:func:`calib_core.anatomy.register`'s ``common_error``) instead of as independent noise."""
 
     point: Array
     covariance: Array
     n_frames: int
     tool_rms_mm: float
     poses: tuple[PointerPose, ...]
+    measurement_covariance: Array | None = None
+    R_camera_pointer: Array | None = None
 
 
 def measure_tip(
@@ -272,9 +278,12 @@ def measure_tip(
         raise last_error
     n = len(tips)
     point = np.mean([t.point for t in tips], axis=0)
-    cov = np.mean([t.covariance for t in tips], axis=0) * (frame_correlation + (1 - frame_correlation) / n)
+    measured = np.mean([t.covariance for t in tips], axis=0) * (frame_correlation + (1 - frame_correlation) / n)
+    measured = 0.5 * (measured + measured.T)
+    U, _, Vt = np.linalg.svd(np.mean([p.T_camera_pointer[:3, :3] for p in poses], axis=0))
+    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt  # the mean rotation (projected onto SO(3))
+    cov = measured
     if offset_covariance is not None:
-        R = np.mean([p.T_camera_pointer[:3, :3] for p in poses], axis=0)
         cov = cov + R @ np.asarray(offset_covariance, dtype=float) @ R.T
     rms = float(np.mean([p.fit_rms_mm for p in poses]))
-    return DigitisedPoint(point, 0.5 * (cov + cov.T), n, rms, tuple(poses))
+    return DigitisedPoint(point, 0.5 * (cov + cov.T), n, rms, tuple(poses), measured, R)

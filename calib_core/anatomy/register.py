@@ -20,12 +20,14 @@ from ..se3 import Array
 from . import guards
 from .mesh import SurfaceIndex
 from .paired import (
+    common_error_pose_covariance,
     fre,
     mirror_check,
     register_paired,
     register_weighted,
     residuals,
     transform_points,
+    unweighted_pose_covariance,
 )
 from .surface import SurfaceFit, refine_surface
 from .tre import fitzpatrick_tre, fle_from_fre, principal_axes, rms_from_covariance, target_covariance, tre_growth
@@ -141,6 +143,7 @@ def register(
     names: list[str] | None = None,
     trim: float = 0.15,
     spread_deg: float = 10.0,
+    common_error: tuple[ArrayLike, ArrayLike] | None = None,
 ) -> Registration:
     """Register the anatomy: ``T_camera_model`` from fiducials paired by index, refined on the bone
     surface when ``mesh`` (a ``trimesh.Trimesh`` or a :class:`SurfaceIndex`, model frame) and
@@ -149,8 +152,12 @@ def register(
     ``model_fiducials`` (N, 3) model frame, ``measured_fiducials`` (N, 3) camera frame, mm;
     ``covariances`` (N, 3, 3) the measured points' (mm², camera frame) for the weighted fit;
     ``fle_mm`` the 3-D RMS FLE if known; ``targets`` named model-frame points for the predicted
-    TRE. Raises :class:`InputError` for < 3 fiducials, unequal counts, non-finite values,
-    collinear fiducials, fewer than 6 surface points or a mesh without the points.
+    TRE. ``common_error`` ``(rotations (N, 3, 3), Σ_δ (3, 3))``: an error the measured fiducials
+    share, ``y_i += R_i δ`` (a tracked pointer's tip offset:
+    :func:`.paired.common_error_pose_covariance`), added to the paired prediction; ``covariances``
+    are then the per-point part only. Raises :class:`InputError` for < 3 fiducials, unequal
+    counts, non-finite values, collinear fiducials, fewer than 6 surface points or a mesh without
+    the points.
     """
     X, Y = guards.check_pairs(model_fiducials, measured_fiducials)
     n = len(X)
@@ -200,6 +207,14 @@ def register(
             f"{mc.fre_rotation_mm:.2f} mm for the best rotation): left and right swapped, or a mirrored model? "
             "The result is the best rotation, not a reflection"
         )
+    if common_error is not None:
+        R, S_delta = _check_common_error(common_error, n)
+        if pose_cov is None:  # the covariance form of eq. 46, to which the shared term adds
+            iso = np.broadcast_to((fle_used**2 / 3) * np.eye(3), (n, 3, 3))
+            pose_cov = unweighted_pose_covariance(T_paired, X, iso)
+        pose_cov = pose_cov + common_error_pose_covariance(
+            T_paired, X, R, S_delta, None if covariances is None else check_covariances(covariances, n)
+        )
     warnings += guards.symmetry_warnings(X, Y, fle_used)
     res_paired = residuals(T_paired, X, Y)
 
@@ -211,6 +226,11 @@ def register(
         index = mesh if isinstance(mesh, SurfaceIndex) else SurfaceIndex(mesh)
         surface = refine_surface(index, S, T_paired, trim=trim, spread_deg=spread_deg)
         T = surface.T
+        if common_error is not None and surface.covariance is not None:
+            warnings.append(
+                "the predicted TRE is the surface fit's: it leaves out the error the digitised points share "
+                "(the pointer's tip offset), which moves the surface points alike"
+            )
         if surface.covariance is None:
             warnings.append(
                 "the surface points do not determine the pose (the fit can slide along the surface): "
@@ -259,9 +279,22 @@ def register(
     )
 
 
+def _check_common_error(common_error, n: int) -> tuple[Array, Array]:
+    """``(rotations (N, 3, 3), Σ_δ (3, 3))`` checked, or :class:`InputError`."""
+    try:
+        R, S = (np.asarray(a, dtype=float) for a in common_error)
+    except (TypeError, ValueError):
+        raise InputError(
+            "common error: expected the pointer's rotations (N×3×3) and its offset covariance (3×3)"
+        ) from None
+    if R.shape != (n, 3, 3) or not np.all(np.isfinite(R)):
+        raise InputError(f"common error: expected {n} finite 3×3 rotations (one per fiducial), got shape {R.shape}")
+    if not np.allclose(R @ np.swapaxes(R, 1, 2), np.eye(3), atol=1e-6) or np.any(np.linalg.det(R) <= 0):
+        raise InputError("common error: every rotation must be a proper rotation matrix")
+    return R, check_covariances(S[None], 1, "common error: the offset covariance")[0]
+
+
 def _isotropic_target_covariances(T: Array, X: Array, P: Array, fle_mm: float) -> Array:
     """Target covariances (M, 3, 3) of the unweighted fit under isotropic FLE (σ² = FLE²/3)."""
-    from .paired import unweighted_pose_covariance
-
     C = np.broadcast_to((fle_mm**2 / 3) * np.eye(3), (len(X), 3, 3))
     return target_covariance(T, unweighted_pose_covariance(T, X, C), P)

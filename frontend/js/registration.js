@@ -188,6 +188,9 @@ async function digitiseFiducial(i) {
   }
   f.measured = out.point_camera_mm;
   f.cov = out.covariance_mm2;
+  // The tip offset's error is shared by every point of one pivot calibration: kept apart for the fit.
+  f.shared = { cameraCov: out.measurement_covariance_mm2, rotation: out.R_camera_pointer,
+    offsetCov: out.tip_offset_covariance_mm2, pivot: out.pivot_calibrated_at };
   setText($("#digitise-state"), `${f.name} digitised (${out.n_frames} frames)`);
   render();
 }
@@ -274,6 +277,14 @@ function registrationBody() {
     measured_covariances: F.map((f) => f.cov),
     excluded: [...R.excluded].sort((a, b) => a - b),
   };
+  // All digitised with one pivot calibration: the camera's part per point and the offset's once
+  // (common_error), so the predicted TRE counts an error that does not average out. Otherwise each
+  // point's whole covariance, as independent noise.
+  const pivot = F[0].shared && F[0].shared.pivot;
+  if (pivot && F.every((f) => f.shared && f.shared.pivot === pivot)) {
+    body.measured_covariances = F.map((f) => f.shared.cameraCov);
+    body.common_error = { rotations: F.map((f) => f.shared.rotation), covariance_mm2: F[0].shared.offsetCov };
+  }
   if (R.model) body.model_id = R.model.id;
   if (R.model && R.surface.length) body.surface_points = R.surface;
   if (Object.keys(R.targets).length) body.targets = R.targets;

@@ -55,6 +55,12 @@ def test_pivot_then_touch_and_digitise_close_to_the_truth(service):
         assert d["n_frames"] == 3 and 0 < d["tool_rms_mm"] < 0.5
         cov = np.asarray(d["covariance_mm2"])
         assert np.allclose(cov, cov.T) and np.all(np.linalg.eigvalsh(cov) > 0)
+        # The parts a registration keeps apart add up to it: the camera's, and the shared tip offset's.
+        R, S = np.asarray(d["R_camera_pointer"]), np.asarray(d["tip_offset_covariance_mm2"])
+        assert np.allclose(R @ R.T, np.eye(3), atol=1e-9) and np.linalg.det(R) > 0
+        assert np.allclose(np.asarray(d["measurement_covariance_mm2"]) + R @ S @ R.T, cov, rtol=1e-9, atol=1e-12)
+        angle = np.degrees(np.arccos(np.clip((np.trace(R.T @ _sim(svc).T_camera_pointer[:3, :3]) - 1) / 2, -1, 1)))
+        assert angle < 1.0  # the pointer's orientation, as it touched
         errors.append(np.linalg.norm(np.asarray(d["point_camera_mm"]) - point))
     assert max(errors) < 1.0, errors  # FLE is ~0.2 mm (benchmarks/results/pointer.md)
 

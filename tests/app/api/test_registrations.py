@@ -176,7 +176,25 @@ def _guard_cases(service) -> dict:
         "surface points without a mesh": ({**body, "surface_points": X}, "both the mesh and the surface points"),
         "names for other fiducials": ({**body, "fiducial_names": ["a", "b"]}, "names"),
         "check points unequal": ({**body, "check_points": {"model": X[:2], "measured": X[:3]}}, "check points"),
+        "a shared error for other fiducials": (
+            {**body, "common_error": {"rotations": [np.eye(3).tolist()] * 2, "covariance_mm2": np.eye(3).tolist()}},
+            "one per fiducial",
+        ),
     }
+
+
+def test_a_shared_pointer_error_raises_the_predicted_tre_and_follows_the_exclusions(service):
+    body = _body(service, seed=5)
+    n = len(body["model_fiducials"])
+    common = {"rotations": [np.eye(3).tolist()] * n, "covariance_mm2": (0.15**2 * np.eye(3)).tolist()}
+    plain = _register(service, body)
+    shared = _register(service, {**body, "common_error": common})
+    assert shared["T_camera_model"] == plain["T_camera_model"]  # the fit is the same: only its prediction
+    for name, tre in plain["predicted_tre_mm"].items():
+        # A common translation of 0.15 mm per axis does not average out: at least √(3·0.15²) ≈ 0.26 mm.
+        assert shared["predicted_tre_mm"][name] > max(tre, 0.25), (name, tre, shared["predicted_tre_mm"])
+    excluded = _register(service, {**body, "common_error": common, "excluded": [1]})
+    assert excluded["n_fiducials"] == n - 1
 
 
 def test_each_refusal_is_422_with_its_reason_and_stores_nothing(service):

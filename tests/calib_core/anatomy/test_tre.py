@@ -144,3 +144,58 @@ def test_with_the_stereo_rigs_own_covariances(patient):
     pred_w = rms_from_covariance(target_covariance(T0, register_weighted(X, Y0, C).covariance, tg))
     np.testing.assert_allclose(pred_w, mc_w, rtol=0.05)
     assert mc_w[-1] < 0.5 * mc_u[-1]
+
+
+def _pointer_rotations(n: int, rng: np.random.Generator, tilt_deg: float = 25.0) -> np.ndarray:
+    """A pointer's orientation at each of ``n`` touches: one mean orientation, tilted up to ``tilt_deg``."""
+    from calib_core import se3
+
+    mean = se3.exp_so3([0.3, -0.2, 0.1])
+    axes = rng.normal(size=(n, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.deg2rad(rng.uniform(0, tilt_deg, n))
+    return np.array([se3.exp_so3(a * w) @ mean for a, w in zip(angles, axes, strict=True)])
+
+
+@pytest.mark.parametrize("weighted", [True, False], ids=["weighted", "unweighted"])
+def test_an_error_the_fiducials_share_is_predicted_and_does_not_average_out(patient, weighted):
+    """One tip-offset error δ for every touch of a pointer (its pivot calibration's): y_i += R_i δ.
+    The prediction with ``common_error`` matches Monte Carlo; without it, it is far too small."""
+    rng = np.random.default_rng(21)
+    X, T0 = patient.fiducials_model, patient.T_camera_model
+    Y0 = patient.fiducials_camera
+    n, tg = len(X), targets_array(patient)
+    # The per-point part: the camera's (anisotropic) for the weighted fit; isotropic for the
+    # unweighted one, whose prediction is eq. 46's covariance form (exact only for isotropic noise).
+    C = patient.stereo_covariances(Y0, 0.03, 3.0 if weighted else 1.0)
+    S_delta = np.diag([0.15, 0.10, 0.12]) ** 2  # the tip offset's covariance, pointer frame (mm²)
+    R = _pointer_rotations(n, rng)
+    delta = rng.multivariate_normal(np.zeros(3), S_delta, size=M)  # one per trial, shared by its points
+    Y = patient.noisy(Y0, C, rng, size=M) + np.einsum("nij,mj->mni", R, delta)
+    if weighted:
+        T_est = register_weighted(X, Y, np.broadcast_to(C, (M, *C.shape))).T
+        fit = dict(covariances=C)
+    else:
+        T_est = register_paired(X, Y)
+        fit = dict(fle_mm=float(np.sqrt(np.mean(np.trace(C, axis1=1, axis2=2)))))
+    mc = _mc_tre(T_est, T0, tg)
+    targets = dict(zip(patient.targets_model, tg, strict=True))
+    with_term = register(X, Y0, targets=targets, common_error=(R, S_delta), **fit)
+    without = register(X, Y0, targets=targets, **fit)
+    predicted = np.array([with_term.targets[k].rms_mm for k in targets])
+    np.testing.assert_allclose(predicted, mc, rtol=0.05)
+    assert np.all(np.array([without.targets[k].rms_mm for k in targets]) < 0.6 * mc)  # it does not average out
+
+
+def test_a_common_error_of_the_wrong_shape_or_not_a_rotation_is_refused(patient):
+    from calib_core.errors import InputError
+
+    X, Y = patient.fiducials_model, patient.fiducials_camera
+    R = np.broadcast_to(np.eye(3), (len(X), 3, 3))
+    for bad, why in [
+        ((R[:-1], np.eye(3) * 0.01), "one per fiducial"),
+        ((R * 2.0, np.eye(3) * 0.01), "proper rotation"),
+        ((R, -np.eye(3)), "positive definite"),
+    ]:
+        with pytest.raises(InputError, match=why):
+            register(X, Y, fle_mm=0.25, common_error=bad)
