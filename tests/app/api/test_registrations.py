@@ -313,7 +313,8 @@ def test_a_model_frame_region_is_placed_by_the_registration_in_force(calibrated)
         lambda: (t := service.get("/tool").json())["risk"] == "unknown" and t, what="unknown"
     )
     assert tool_status["distance_mm"] is None and tool_status["nearest_region"] == "nerve"
-    assert "active" not in _allowed(service)
+    # GET /mode's "allowed" may be a tick old (a region is not an event); the request is judged afresh.
+    service.wait_for(lambda: "active" not in _allowed(service), what="active no longer allowed")
     r = service.post("/mode", role="surgeon", json={"target": "active"})
     assert r.status_code == 409 and "clear_of_regions" in r.json()["detail"]
 
@@ -333,7 +334,9 @@ def test_a_model_frame_region_is_placed_by_the_registration_in_force(calibrated)
     m = service.get("/mode").json()
     assert m["mode"] == "standby" and "registration_withdrawn" in [a["name"] for a in m["alarms"]]
     assert service.post("/alarms/acknowledge").status_code == 200
-    assert "active" not in _allowed(service)
+    service.wait_for(lambda: "active" not in _allowed(service), what="active no longer allowed")
+    r = service.post("/mode", role="surgeon", json={"target": "active"})
+    assert r.status_code == 409 and "clear_of_regions" in r.json()["detail"]
     assert [x["placed"] for x in service.get("/regions").json() if x["frame"] == "model"] == [False]
 
 

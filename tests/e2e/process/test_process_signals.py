@@ -160,6 +160,18 @@ def _send(srv: Server, sig: str, target: str) -> float:
     return t0
 
 
+def _interrupted_while_python_starts(sig: str, rc: int | None, log: str) -> bool:
+    """A SIGINT that lands while CPython itself initialises (its standard streams or ``site``,
+    before any of our code): CPython's own "Fatal Python error" with a KeyboardInterrupt, exit 1.
+    The process stopped as asked; nothing of ours ran, so there is nothing of ours to judge."""
+    return (
+        sig == "SIGINT"
+        and rc == 1
+        and re.search(r"Fatal Python error: init_(sys_streams|import_site)", log) is not None
+        and log.rstrip().endswith("KeyboardInterrupt")
+    )
+
+
 def _check_stopped(srv: Server, sig: str, target: str, t0: float, *, shm: set[str] = frozenset()) -> Stopped:
     """Everything the promise says, from the signal sent at ``t0``."""
     rc = srv.wait_exit(max(t0 + LIMIT_S - time.monotonic(), 0.0))
@@ -170,6 +182,9 @@ def _check_stopped(srv: Server, sig: str, target: str, t0: float, *, shm: set[st
     gone = srv.wait_group_gone(max(t0 + LIMIT_S - time.monotonic(), 0.3))
     assert gone, f"processes of the group left after {sig} to the {target}: {_group(srv)}"
     number = SIGNALS[sig].value
+    if _interrupted_while_python_starts(sig, rc, log):
+        assert "app/" not in log and "calib_core/" not in log, log[-3000:]  # before any of our code
+        return Stopped(rc, took, log)
     assert rc in (0, -number, 128 + number), f"exit code {rc} after {sig}:\n{log[-3000:]}"
     assert "leaked semaphore" not in log and "resource_tracker" not in log, log[-3000:]
     assert "Fatal Python error" not in log, log[-3000:]
