@@ -37,13 +37,20 @@ export async function loadSessions(select = null) {
 
 async function openSession(sid) {
   S.session = sid;
+  S.sessionInfo = null;
   S.result = null;
   S.review = null;
   S.convergence = [];
   S.selectedPose = null;
-  S.sessionInfo = await guarded("session", () => api(`/calibrations/${sid}`));
+  const info = await guarded("session", () => api(`/calibrations/${sid}`));
+  // Another session opened meanwhile (the page opens the newest, the user picks another): a late
+  // answer for this one must not overwrite that one's info, poses or result.
+  if (sid !== S.session) return;
+  S.sessionInfo = info;
   await refreshPoses();
+  if (sid !== S.session) return;
   await loadResult();
+  if (sid !== S.session) return;
   refreshNextPose();
 }
 

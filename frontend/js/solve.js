@@ -52,6 +52,7 @@ export async function loadResult({ known = false } = {}) {
     const result = await api(`/calibrations/${sid}/result`);
     if (sid === S.session) await showResult(result);
   } catch (e) {
+    if (sid !== S.session) return; // another session is open now: this one's answer is stale
     if (e.status !== 404) notify(`result: ${e.message}`);
     S.result = null;
     S.review = null;
