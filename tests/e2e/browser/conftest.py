@@ -45,6 +45,7 @@ _HERE = Path(__file__).parent
 #: SwiftShader keep the page busy for 5-30 s on a loaded 2-core machine, and a click or a
 #: screenshot waits for it.
 PAGE_TIMEOUT_MS = 60_000
+EXPECT_TIMEOUT_MS = 20_000
 
 
 def pytest_collection_modifyitems(config, items):
@@ -142,7 +143,10 @@ def console_errors(_page_and_console) -> list[str]:
 
 @pytest.fixture(scope="package")
 def expect(browser):
-    """``playwright.sync_api.expect``: assertions that retry until they hold (5 s by default)."""
+    """``playwright.sync_api.expect``: assertions that retry until they hold, here for up to
+    ``EXPECT_TIMEOUT_MS`` (Playwright's 5 s default is too short for a shared 2-core machine
+    where the page, the service and the other worker compete; a wrong state still fails, later)."""
     from playwright.sync_api import expect
 
+    expect.set_options(timeout=EXPECT_TIMEOUT_MS)
     return expect
