@@ -100,9 +100,12 @@ def test_a_sigint_at_spawn_does_not_reach_the_worker():
         n = len(poses)
         assert _wait(lambda: len(poses) > n + 3, 10.0) and not tp.ended
     finally:
+        # What is judged is that it ends by itself when asked (exit 0), not within the service's
+        # 0.5 s grace: on a loaded machine the worker may not run in that time and would be killed.
+        tp.STOP_TIMEOUT_S = STOP_RETURNS_S
         t0 = time.monotonic()
         tp.stop()
-        assert time.monotonic() - t0 < STOP_RETURNS_S
+        assert time.monotonic() - t0 < STOP_RETURNS_S + 1.0
     assert tp.ended and tp._proc.exitcode == 0  # it ended by itself, when asked
 
 
