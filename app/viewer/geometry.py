@@ -214,6 +214,7 @@ REGISTRATION_RED_MM = 1.0
 TRE_SCALES = (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000)
 TRE_MIN_RADIUS_MM = 2.0  # a predicted-TRE sphere drawn smaller than this is lost on a 200 mm bone
 TRE_COLOR: RGB = (60, 170, 230)
+PREDICTED_COLOR: RGB = (200, 0, 200)  # where the fit (or the model) puts a point: pose corners, fiducials, checks
 EXCLUDED_COLOR: RGB = (140, 140, 140)
 BONE_COLOR: RGB = (230, 220, 195)
 

@@ -47,6 +47,7 @@ from .geometry import (
     MM,
     MODE_COLORS,
     NO_RISK_COLOR,
+    PREDICTED_COLOR,
     TRE_COLOR,
     RegistrationDrawing,
     arm_points,
@@ -359,7 +360,7 @@ class Viewer:
                 "predicted": sc.add_point_cloud(
                     "/camera/selection/predicted",
                     (pr * MM).astype(np.float32),
-                    (200, 0, 200),
+                    PREDICTED_COLOR,
                     point_size=0.003,
                     point_shape="diamond",
                     precision="float32",
@@ -434,23 +435,20 @@ class Viewer:
             self._registration = (str(label), d)
             h: dict[str, Any] = {}
             new_view = self._place_bone(d, vertices, faces) or first
-            h["measured"] = sc.add_point_cloud(
-                "/camera/registration/measured",
-                f32(d.fiducials_measured),
-                d.fiducial_colors,
-                point_size=0.004,
-                point_shape="circle",
-                precision="float32",
-            )
-            h["predicted"] = sc.add_point_cloud(
-                "/camera/registration/predicted",
-                f32(d.fiducials_predicted),
-                (200, 0, 200),
-                point_size=0.003,
-                point_shape="diamond",
-                precision="float32",
-            )
-            segs, colors = self._registration_residual_geometry(d)
+
+            def cloud(name: str, points, colors, size: float, shape: str):
+                return sc.add_point_cloud(
+                    f"/camera/registration/{name}",
+                    f32(points),
+                    colors,
+                    point_size=size,
+                    point_shape=shape,
+                    precision="float32",
+                )
+
+            h["measured"] = cloud("measured", d.fiducials_measured, d.fiducial_colors, 0.004, "circle")
+            h["predicted"] = cloud("predicted", d.fiducials_predicted, PREDICTED_COLOR, 0.003, "diamond")
+            segs, colors = self._residual_pairs(d.fiducials_measured, d.fiducials_predicted, d.fiducial_colors)
             h["residuals"] = sc.add_line_segments("/camera/registration/residuals", segs, colors, thickness=0.0015)
             for i, name in enumerate(d.fiducial_names):
                 err = d.fiducial_errors_mm[i]
@@ -463,14 +461,8 @@ class Viewer:
                     anchor="bottom-left",
                 )
             if d.surface_points is not None:
-                h["surface"] = sc.add_point_cloud(
-                    "/camera/registration/surface",
-                    f32(d.surface_points),
-                    d.surface_colors if d.surface_colors is not None else (0, 140, 255),
-                    point_size=0.002,
-                    point_shape="circle",
-                    precision="float32",
-                )
+                colors = d.surface_colors if d.surface_colors is not None else (0, 140, 255)
+                h["surface"] = cloud("surface", d.surface_points, colors, 0.002, "circle")
             for i, t in enumerate(d.targets):
                 h[f"target/{i}"] = sc.add_icosphere(
                     f"/camera/registration/targets/{i}",
@@ -489,23 +481,9 @@ class Viewer:
                     anchor="top-left",
                 )
             if len(d.check_measured):
-                h["check_measured"] = sc.add_point_cloud(
-                    "/camera/registration/check_measured",
-                    f32(d.check_measured),
-                    d.check_colors,
-                    point_size=0.004,
-                    point_shape="square",
-                    precision="float32",
-                )
-                h["check_predicted"] = sc.add_point_cloud(
-                    "/camera/registration/check_predicted",
-                    f32(d.check_predicted),
-                    (200, 0, 200),
-                    point_size=0.003,
-                    point_shape="diamond",
-                    precision="float32",
-                )
-                csegs, ccolors = self._check_geometry(d)
+                h["check_measured"] = cloud("check_measured", d.check_measured, d.check_colors, 0.004, "square")
+                h["check_predicted"] = cloud("check_predicted", d.check_predicted, PREDICTED_COLOR, 0.003, "diamond")
+                csegs, ccolors = self._residual_pairs(d.check_measured, d.check_predicted, d.check_colors)
                 h["check_lines"] = sc.add_line_segments(
                     "/camera/registration/check_lines", csegs, ccolors, thickness=0.0015
                 )
@@ -588,17 +566,11 @@ class Viewer:
             cam.position = position
             cam.look_at = look_at
 
-    def _registration_residual_geometry(self, d: RegistrationDrawing) -> tuple[Array, Array]:
-        """Fiducial residual segments ``(N, 2, 3)`` m (measured → mapped model fiducial, magnified)
-        and their colours ``(N, 2, 3)`` uint8."""
-        k = float(self.gui_reg_magnification.value)
-        segs = residual_segments(d.fiducials_measured, d.fiducials_predicted, k) * MM
-        return segs.astype(np.float32), np.repeat(d.fiducial_colors[:, None, :], 2, axis=1)
-
-    def _check_geometry(self, d: RegistrationDrawing) -> tuple[Array, Array]:
-        k = float(self.gui_reg_magnification.value)
-        segs = residual_segments(d.check_measured, d.check_predicted, k) * MM
-        return segs.astype(np.float32), np.repeat(d.check_colors[:, None, :], 2, axis=1)
+    def _residual_pairs(self, measured: Array, predicted: Array, colors: Array) -> tuple[Array, Array]:
+        """Residual segments ``(N, 2, 3)`` m (measured → mapped model point, at the registration
+        panel's magnification) and their colours ``(N, 2, 3)`` uint8: fiducials and check points."""
+        segs = residual_segments(measured, predicted, float(self.gui_reg_magnification.value)) * MM
+        return segs.astype(np.float32), np.repeat(colors[:, None, :], 2, axis=1)
 
     def _redraw_registration_residuals(self) -> None:
         with self._lock, self.server.atomic():
@@ -606,9 +578,14 @@ class Viewer:
             if reg is None:
                 return
             h = self._registration_handles
-            h["residuals"].points, h["residuals"].colors = self._registration_residual_geometry(reg[1])
+            d = reg[1]
+            h["residuals"].points, h["residuals"].colors = self._residual_pairs(
+                d.fiducials_measured, d.fiducials_predicted, d.fiducial_colors
+            )
             if "check_lines" in h:
-                h["check_lines"].points, h["check_lines"].colors = self._check_geometry(reg[1])
+                h["check_lines"].points, h["check_lines"].colors = self._residual_pairs(
+                    d.check_measured, d.check_predicted, d.check_colors
+                )
 
     # ------------------------------------------------------------------------------- frames
     def _changed(self, part: str, key: str, *values) -> bool:
