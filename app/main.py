@@ -29,7 +29,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
 from app.api import api_router
-from app.api.routes import pointer as pointer_routes
+from app.api.routes import models as models_routes
 from app.auth import TokenCache
 from app.db import open_database
 from app.errors import ERROR_TABLE, STATUS_CODES, Unauthorized, http_error
@@ -126,7 +126,6 @@ def create_app(settings: Settings | None = None, *, stop_requested: Callable[[],
         )
         registrations.restore()  # the registration in force places the model-frame regions again
         app.state.models, app.state.registrations = models, registrations
-        runtime.models, runtime.registrations = models, registrations  # for the 3D viewer
         sessions = SessionService(db, robot_id=settings.robot_id, default_robot=runtime.robot_description)
         in_force = sessions.in_force()
         if in_force is not None:
@@ -173,7 +172,6 @@ def create_app(settings: Settings | None = None, *, stop_requested: Callable[[],
     app.state.hub = EventHub()
 
     app.include_router(api_router)
-    app.include_router(pointer_routes.router, prefix=api_router.prefix, responses=api_router.responses)
 
     def _error(status: int, detail, code: str, error: str | None = None, headers: dict | None = None):
         body = {"detail": detail, "code": code} | ({"error": error} if error else {})
@@ -209,7 +207,8 @@ def create_app(settings: Settings | None = None, *, stop_requested: Callable[[],
             allow_methods=["GET", "POST", "PATCH", "DELETE"],
             allow_headers=["Authorization", "Content-Type"],
         )
-    app.add_middleware(BodyLimit, limit=settings.max_upload_bytes, paths={"/api/v1/models": settings.max_model_bytes})
+    model_uploads = api_router.prefix + models_routes.router.prefix  # POST /models: bone meshes, larger
+    app.add_middleware(BodyLimit, limit=settings.max_upload_bytes, paths={model_uploads: settings.max_model_bytes})
     # The page at "/" and its assets under /static: a catch-all mount at "/" would answer every
     # path the API does not know — and a wrong method on an API path with the mount's 405.
     if (FRONTEND / "index.html").is_file():

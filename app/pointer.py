@@ -171,12 +171,7 @@ class SimulatedPointer:
 
     def in_view(self, T_camera_pointer: Array, margin_px: float = VISIBLE_MARGIN_PX) -> bool:
         """Every corner of the board in front of both cameras and ``margin_px`` inside both images."""
-        T = np.asarray(T_camera_pointer, dtype=float)
-        X = self.tool.spec.points() @ T[:3, :3].T + T[:3, 3]
-        if (X[:, 2] <= 0).any() or (self.camera.to_right(X)[:, 2] <= 0).any():
-            return False
-        left, right = self.camera.project(X)
-        return bool(self.camera.in_image(left, margin_px).all() and self.camera.in_image(right, margin_px).all())
+        return self._margin_px(np.asarray(T_camera_pointer, dtype=float)) >= margin_px
 
     # ----------------------------------------------------------------------- images
     def render(self, T_camera_pointer: Array) -> tuple[np.ndarray, np.ndarray]:

@@ -89,10 +89,6 @@ class Runtime:
             )
             self._tracking = TrackingProcess(spec, self._observe_track)
         self.audit_verification = None
-        # Attached by the service's lifespan (the 3D viewer reaches them through the runtime):
-        # app.services.bone_models.BoneModelService, app.services.registrations.RegistrationService.
-        self.models = None
-        self.registrations = None
         self._status: tuple[float, int, dict] | None = None  # GET /mode snapshot: (time, version, status)
         self._status_version = 0
         # Until the latency is measured, the budget with the least latency; stepped time has none.

@@ -17,6 +17,7 @@ from .routes import (
     health,
     mode,
     models,
+    pointer,
     regions,
     registrations,
     sim,
@@ -40,8 +41,7 @@ api_router = APIRouter(
 )
 for module in (health, mode, calibrations, capture, tracking, regions, audit, viewer, events):
     api_router.include_router(module.router)
-api_router.include_router(models.router)
-api_router.include_router(registrations.router)
-api_router.include_router(sim.router)
+for module in (models, registrations, sim, pointer):  # the registration of the anatomy, and its pointer
+    api_router.include_router(module.router)
 
 __all__ = ["api_router"]

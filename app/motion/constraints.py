@@ -181,10 +181,6 @@ class VelocityFilter:
         self._centres = np.array([c for c, _ in spheres]).reshape(-1, 3)
         self._radii = np.array([r for _, r in spheres])
 
-    def states(self, p: ArrayLike) -> list[RegionState]:
-        """Every region's signed distance and normal at ``p`` (3,)."""
-        return [region_state(r, p) for r in self.regions]
-
     def project_goal(self, goal: ArrayLike, *, passes: int = 8) -> tuple[Array, bool]:
         """A goal (3,) within the margin of a region moved out to the margin along the region's
         normal; ``(goal', ok)``, ``ok`` False when overlapping regions keep pushing it back in

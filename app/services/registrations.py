@@ -23,7 +23,8 @@ import threading
 from typing import Any
 
 import numpy as np
-from sqlalchemy import func, select
+from sqlalchemy import select
+from sqlalchemy.orm import defer
 
 from app.db import Database, RegistrationRow
 from app.db.models import utcnow
@@ -80,6 +81,11 @@ def audit_summary(answer: dict) -> str:
     if check is not None:
         parts.append(f"check points RMS {check:.3f} mm")
     return "; ".join(parts) + f"; sha256 {digest}"
+
+
+def in_force_of(row: RegistrationRow) -> RegistrationInForce:
+    """What the supervisor holds of a registration put in force (on accept and on restart alike)."""
+    return RegistrationInForce(np.asarray(row.answer["T_camera_model"], float), str(row.id), audit_summary(row.answer))
 
 
 def _check_points(cp: dict, T: np.ndarray) -> tuple[list[dict], float]:
@@ -251,13 +257,12 @@ class RegistrationService:
     def list(self) -> list[dict]:
         with self.db.session() as s:
             rows = s.scalars(
-                select(RegistrationRow).where(RegistrationRow.robot_id == self.robot_id).order_by(RegistrationRow.id)
+                select(RegistrationRow)
+                .options(defer(RegistrationRow.answer))  # the summary columns only: no points, no inputs
+                .where(RegistrationRow.robot_id == self.robot_id)
+                .order_by(RegistrationRow.id)
             ).all()
             return [summary_json(r) for r in rows]
-
-    def count(self) -> int:
-        with self.db.session() as s:
-            return s.scalar(select(func.count()).where(RegistrationRow.robot_id == self.robot_id)) or 0
 
     def _accepted(self, s) -> RegistrationRow | None:
         return s.scalar(
@@ -296,10 +301,9 @@ class RegistrationService:
                 if previous is not None:
                     previous.state = "superseded"
                 row.state, row.decided_at, row.decided_by = "accepted", now, actor
-                T = np.asarray(row.answer["T_camera_model"], float)
-                summary = audit_summary(row.answer)
+                in_force = in_force_of(row)
                 answer = registration_json(row)
-            self.supervisor.set_registration(RegistrationInForce(T, str(rid), summary), actor=actor)
+            self.supervisor.set_registration(in_force, actor=actor)
         self._publish("accepted", rid, "accepted")
         return answer
 
@@ -325,5 +329,5 @@ class RegistrationService:
             row = self._accepted(s)
             if row is None:
                 return
-            rid, T, summary = row.id, np.asarray(row.answer["T_camera_model"], float), audit_summary(row.answer)
-        self.supervisor.set_registration(RegistrationInForce(T, str(rid), summary), actor=RESTORED)
+            in_force = in_force_of(row)
+        self.supervisor.set_registration(in_force, actor=RESTORED)

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from app.supervisor.regions import Box, Capsule, Mesh, Region, Sphere, perpendicular
+from calib_core.anatomy.paired import transform_points
 from calib_core.serial import SerialArm
 from calib_core.triglide import Triglide
 
@@ -219,13 +220,6 @@ EXCLUDED_COLOR: RGB = (140, 140, 140)
 BONE_COLOR: RGB = (230, 220, 195)
 
 
-def place_points(T: Array, points: Array) -> Array:
-    """Points ``(N, 3)`` mapped by the rigid transform ``T`` (4, 4): ``R p + t`` for each (e.g. model
-    (CT) frame into the camera frame by ``T_camera_model``)."""
-    T = np.asarray(T, dtype=float)
-    return np.asarray(points, dtype=float) @ T[:3, :3].T + T[:3, 3]
-
-
 def registration_thresholds(fle_mm: float | None) -> tuple[float, float]:
     """``(green_below_mm, red_above_mm)`` of the registration's colour scale: ``(FLE, 2·FLE)`` for a
     positive finite FLE, else ``(0.5, 1.0)`` mm."""
@@ -339,7 +333,7 @@ def registration_drawing(
         names = payload.get("fiducial_names")
     names = [str(s) for s in names] if names and len(names) == n else [f"F{i + 1}" for i in range(n)]
     green, red = registration_thresholds(payload.get("fle_mm"))
-    predicted = place_points(T, X)
+    predicted = transform_points(T, X)
     errors = np.linalg.norm(predicted - Y, axis=1)
     fid_colors = graded_colors(errors, green, red)
     fid_colors[excluded] = EXCLUDED_COLOR
@@ -350,7 +344,7 @@ def registration_drawing(
         F = np.asarray(faces, dtype=np.int64)
         if F.ndim != 2 or F.shape[1] != 3 or len(F) == 0 or F.min() < 0 or F.max() >= len(V):
             raise ValueError(f"mesh faces: expected (F, 3) indices of the {len(V)} vertices")
-        mesh_v, mesh_f = place_points(T, V), F
+        mesh_v, mesh_f = transform_points(T, V), F
 
     surf = dist = surf_colors = None
     if payload.get("surface_points") is not None:
@@ -364,7 +358,7 @@ def registration_drawing(
 
             # The mesh and the points in the same frame: the points back into the model's.
             index = SurfaceIndex(mesh_from_arrays(np.asarray(vertices, dtype=float), mesh_f))
-            dist = index.closest(place_points(np.linalg.inv(T), surf))[1]
+            dist = index.closest(transform_points(np.linalg.inv(T), surf))[1]
         if dist is not None:
             surf_colors = graded_colors(dist, green, red)
 
@@ -374,7 +368,8 @@ def registration_drawing(
     for name, t in targets_in.items():
         centre = np.asarray(t["point_camera"], dtype=float) if isinstance(t, dict) and "point_camera" in t else None
         if centre is None:  # a bare model-frame point
-            centre = place_points(T, np.asarray(t["point_model"] if isinstance(t, dict) else t, dtype=float)[None])[0]
+            model_point = np.asarray(t["point_model"] if isinstance(t, dict) else t, dtype=float)
+            centre = transform_points(T, model_point[None])[0]
         rms = float(t.get("rms_mm", rms_of.get(name, np.nan)) if isinstance(t, dict) else rms_of.get(name, np.nan))
         if centre.shape != (3,) or not np.isfinite(centre).all() or not np.isfinite(rms):
             raise ValueError(f"target {name}: expected a finite point and RMS TRE")

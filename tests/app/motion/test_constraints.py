@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from app.motion.constraints import (
@@ -68,14 +68,13 @@ velocity = st.tuples(*(st.floats(-120, 120),) * 3).map(np.array)
     speed=st.floats(5.0, 60.0),
 )
 def test_random_and_region_seeking_streams_never_enter_a_margin_nor_speed(start, commands, speed):
-    """Each command is held for 15 ticks: a random velocity, or "head for region i's centre" at
+    """Each command is held for 12 ticks: a random velocity, or "head for region i's centre" at
     three times the speed limit (the adversary: it pushes straight in)."""
     f = VelocityFilter(REGIONS, CFG)
     p = start
     if _clearance(p) < CFG.d_safe_mm:
         p, ok = f.project_goal(p)
-        if not ok or _clearance(p) < CFG.d_safe_mm:
-            return
+        assume(ok and _clearance(p) >= CFG.d_safe_mm)  # counted by Hypothesis, not a silent pass
     for cmd in commands:
         for _ in range(12):
             if isinstance(cmd, int):

@@ -18,7 +18,7 @@ import time
 import numpy as np
 
 from app.supervisor import CalibrationInForce, Mesh, Supervisor, SupervisorConfig
-from app.supervisor.table import Mode
+from app.supervisor.table import TABLE, Event, Mode
 
 from .test_regions import icosphere
 from .test_supervisor import P_PARALLEL, Q_SERIAL, Rig
@@ -212,8 +212,11 @@ def test_estop_is_not_delayed_by_many_large_meshes():
     dt = time.perf_counter() - t0
     t.join()
     assert out.mode is Mode.FAULT and results["out"].accepted is False
-    # The e-stop came first although the request's guards were being computed (it is rejected in
-    # fault); how long the e-stop took is the supervisor benchmark's, not a test's.
+    # The e-stop came first although the request's guards were being computed: the request is
+    # refused for the fault, not for its guards (the tool is inside the meshes, so judged before
+    # the e-stop it would be refused as not clear of regions). How long the e-stop took is the
+    # supervisor benchmark's, not a test's.
+    assert results["out"].reason == TABLE[Mode.FAULT, Event.REQUEST_ACTIVE].reason, results["out"].reason
     print(f"\nguard values with 10 × 20 480-face meshes: {guard_s * 1e3:.0f} ms; estop returned in {dt * 1e3:.2f} ms")
 
 

@@ -17,13 +17,13 @@ from app.viewer.geometry import (
     RESIDUAL_STOPS,
     TRE_MIN_RADIUS_MM,
     graded_colors,
-    place_points,
     registration_drawing,
     registration_thresholds,
     registration_view,
     tre_scale,
 )
 from calib_core.anatomy import register
+from calib_core.anatomy.paired import transform_points
 from calib_core.anatomy.phantom import Patient, bone_mesh
 
 TOL_MM = 1e-9
@@ -48,8 +48,8 @@ def _payload(patient: Patient, *, excluded=(), fle_mm=None, seed=0, surface: int
     out = reg.to_json()
     T = reg.T_camera_model
     check_model = X[:2] + [5.0, 5.0, 0.0]
-    check_meas = place_points(patient.T_camera_model, check_model) + rng.normal(0, 0.2, (2, 3))
-    pred = place_points(T, check_model)
+    check_meas = transform_points(patient.T_camera_model, check_model) + rng.normal(0, 0.2, (2, 3))
+    pred = transform_points(T, check_model)
     out |= {
         "id": 1,
         "state": "proposed",
@@ -66,7 +66,7 @@ def _payload(patient: Patient, *, excluded=(), fle_mm=None, seed=0, surface: int
         ],
     }
     if surface:
-        out["surface_points"] = place_points(T, patient.surface_points_model(surface, rng)).tolist()
+        out["surface_points"] = transform_points(T, patient.surface_points_model(surface, rng)).tolist()
     return out
 
 
@@ -182,7 +182,7 @@ def test_surface_distances_are_measured_to_the_placed_mesh_when_missing(patient)
     on_model = (
         tri.mean(axis=1) + np.sign(np.einsum("ij,ij->i", normal, tri.mean(axis=1))[:, None]) * normal * heights[:, None]
     )
-    p["surface_points"] = place_points(T, on_model).tolist()
+    p["surface_points"] = transform_points(T, on_model).tolist()
     d = registration_drawing(p, V, F)
     np.testing.assert_allclose(d.surface_distances_mm, heights, atol=1e-6)
     order = np.argsort(d.surface_distances_mm)
@@ -212,7 +212,7 @@ def test_the_view_frames_the_bone(patient):
 def test_the_view_keeps_the_robot_behind_the_bone(patient):
     d = registration_drawing(_payload(patient))
     up = np.array([0.0, 0.0, 1.0])
-    base = place_points(patient.T_camera_model, np.zeros((1, 3)))[0] * MM + [0.1, 0.05, -0.04]  # beside it
+    base = transform_points(patient.T_camera_model, np.zeros((1, 3)))[0] * MM + [0.1, 0.05, -0.04]  # beside it
     position, look_at = registration_view(d, np.radians(50), up, avoid=base)
     to_base = base - look_at
     to_eye = position - look_at

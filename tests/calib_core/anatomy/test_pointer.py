@@ -84,11 +84,9 @@ def test_pivot_guards_refuse_with_one_line():
         pivot_calibration(bad)
     with pytest.raises(InputError, match=r"shape \(K, 4, 4\)"):
         pivot_calibration(np.zeros((5, 3, 4)))
-    for exc_line in ("3 poses given",):
-        try:
-            pivot_calibration(poses[:3])
-        except InputError as exc:
-            assert "\n" not in str(exc) and exc_line in str(exc)
+    with pytest.raises(InputError, match="3 poses given") as exc:  # one line, naming what was given
+        pivot_calibration(poses[:3])
+    assert "\n" not in str(exc.value)
 
 
 def test_the_tip_covariance_agrees_with_a_monte_carlo_spread():
