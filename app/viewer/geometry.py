@@ -126,6 +126,59 @@ def residual_stats(measured_mm: Array, predicted_mm: Array) -> tuple[float, floa
     return float(np.sqrt(np.mean(r**2))), float(r.max())
 
 
+# ---------------------------------------------------------------------------------- motion
+# What the scene draws of a task (contract §10): its planned path, the executed trace coloured by
+# tracking error (green at 0 → amber → red at the issue's 0.8 mm max and beyond), and the
+# constraint acting on the teleoperated tool (the regions it names highlighted, an arrow along the
+# nearest one's outward normal at the tool).
+TRACE_RED_MM = 0.8
+TRACE_MAX_SEGMENTS = 2000  # a long trace is thinned to this many segments (one message, a few Hz)
+PATH_COLOR: RGB = (40, 110, 230)
+NO_ERROR_COLOR: RGB = (150, 150, 150)  # a trace sample without an error (not yet following)
+REGION_ACTIVE_COLOR: RGB = (255, 210, 0)
+CONSTRAINT_COLORS: dict[str, RGB] = {"constrained": (255, 150, 0), "held": (225, 30, 30)}
+CONSTRAINT_ARROW_MM = 15.0
+
+
+def trace_segments(
+    measured_mm: Array,
+    error_mm: Sequence[float | None],
+    *,
+    red_at_mm: float = TRACE_RED_MM,
+    max_segments: int = TRACE_MAX_SEGMENTS,
+) -> tuple[Array, Array]:
+    """The executed trace as line segments ``(K, 2, 3)`` mm between consecutive measured tool
+    points (``(M, 3)`` mm, camera frame) and their per-vertex colours ``(K, 2, 3)`` uint8 by each
+    point's tracking error (``(M,)`` mm; None or NaN: grey). At most ``max_segments`` (evenly
+    thinned, the last point kept); ``K = 0`` for fewer than two points."""
+    P = np.asarray(measured_mm, dtype=float).reshape(-1, 3)
+    e = np.array([np.nan if v is None else v for v in error_mm], dtype=float)
+    if len(e) != len(P):
+        raise ValueError(f"{len(P)} trace points but {len(e)} errors")
+    if len(P) < 2:
+        return np.zeros((0, 2, 3)), np.zeros((0, 2, 3), dtype=np.uint8)
+    if len(P) - 1 > max_segments:
+        keep = np.unique(np.round(np.linspace(0, len(P) - 1, max_segments + 1)).astype(int))
+        P, e = P[keep], e[keep]
+    colors = residual_colors(np.nan_to_num(e, nan=0.0), red_at_mm)
+    colors[~np.isfinite(e)] = NO_ERROR_COLOR
+    return polyline_segments(P), np.stack([colors[:-1], colors[1:]], axis=1)
+
+
+def constraint_arrow(tool_mm: Array, region: Region, length_mm: float = CONSTRAINT_ARROW_MM) -> Array | None:
+    """A segment ``(2, 3)`` mm from the tool along ``region``'s outward normal there (away from it:
+    the direction the constraint pushes), or None where the normal is undefined (the tool on the
+    boundary's nearest point itself)."""
+    p = np.asarray(tool_mm, dtype=float)
+    away = p - np.asarray(region.nearest_point(p), dtype=float)
+    n = float(np.linalg.norm(away))
+    if n < 1e-9:
+        return None
+    if region.distance(p) < 0:  # inside: out is towards the boundary
+        away = -away
+    return np.stack([p, p + length_mm * away / n])
+
+
 def capsule_mesh(a: Array, b: Array, radius: float, *, segments: int = 24, rings: int = 6) -> tuple[Array, Array]:
     """A closed triangle mesh of the capsule around segment ``a``–``b`` (3,) mm: vertices (V, 3)
     on its surface, outward faces (F, 3). Two hemispheres of ``rings`` latitude steps each and the

@@ -14,6 +14,10 @@ camera controls assume, so the robot's millimetres are scaled by :data:`~.geomet
     /camera/registration/...          the registration's measured and mapped model fiducials with their
                                       residuals, surface points by distance, predicted-TRE spheres, check points
     /camera/mode_label, mode_lamp     the supervisor's mode (also at the top of the GUI panel)
+    /camera/task/path, task/trace     the current task's planned path (1 mm polyline) and its executed
+                                      trace (measured tool points) coloured by tracking error
+    /camera/constraint, _label        teleoperation: an arrow along the acting region's normal at the tool
+                                      (the regions the constraint names are highlighted)
 
 Nodes are created once (their handles in :class:`SceneHandles`); a loop (:attr:`Viewer.RATE_HZ`)
 reads the runtime, compares with what it last sent and assigns only the props that changed, all
@@ -44,13 +48,18 @@ from app.supervisor.regions import Region, nearest_region
 
 from .geometry import (
     BONE_COLOR,
+    CONSTRAINT_COLORS,
     MM,
     MODE_COLORS,
     NO_RISK_COLOR,
+    PATH_COLOR,
     PREDICTED_COLOR,
+    REGION_ACTIVE_COLOR,
+    REGION_COLOR,
     TRE_COLOR,
     RegistrationDrawing,
     arm_points,
+    constraint_arrow,
     initial_view,
     mode_html,
     polyline_segments,
@@ -61,6 +70,7 @@ from .geometry import (
     residual_segments,
     residual_stats,
     risk_color,
+    trace_segments,
     triglide_drawing,
     wxyz,
 )
@@ -106,6 +116,10 @@ class SceneHandles:
     clearance_label: viser.LabelHandle
     mode_label: viser.LabelHandle
     mode_lamp: viser.IcosphereHandle
+    task_path: viser.LineSegmentsHandle  # camera frame
+    task_trace: viser.LineSegmentsHandle
+    constraint: viser.LineSegmentsHandle
+    constraint_label: viser.LabelHandle
 
 
 def _same_regions(a: Sequence[Region] | None, b: Sequence[Region]) -> bool:
@@ -130,6 +144,8 @@ class Viewer:
     ERROR_LOG_INTERVAL_S = 30.0
     TOOL_DEADBAND_MM = 0.05  # tracking jitter (~0.01 mm per frame) below this is not resent
     MODE_LABEL_HEIGHT_MM = 500.0  # above the serial base, over the arm (~450 mm at its highest)
+    TRACE_HZ = 4.0  # the executed trace is read and resent at most this often (it grows at 30 Hz)
+    FINAL_TASK_STATES = ("done", "aborted")
 
     def __init__(self, runtime, host: str, port: int, *, loop: bool = True):
         import viser
@@ -155,6 +171,8 @@ class Viewer:
         self._registration: tuple[str, RegistrationDrawing] | None = None
         self._registration_handles: dict[str, Any] = {}
         self._bone: tuple[Array, Array, Any, Any] | None = None  # model V, F, frame and mesh handles
+        self._task_shown = None  # the task drawn: the current one, else the last one that was
+        self._trace_read_at = -np.inf  # time.monotonic() of the last read of its trace
         with self.server.atomic():
             self._build_scene()
             self._build_gui()
@@ -262,6 +280,19 @@ class Viewer:
         )
         h["mode_label"] = sc.add_label("/camera/mode_label", "mode: …", anchor="bottom-center")
         h["mode_lamp"] = sc.add_icosphere("/camera/mode_lamp", radius=0.012, color=MODE_COLORS["standby"])
+        # Motion: the task's path and trace, the constraint's arrow; hidden until there is one.
+        h["task_path"] = sc.add_line_segments(
+            "/camera/task/path", np.zeros((1, 2, 3)), PATH_COLOR, thickness=0.002, visible=False
+        )
+        h["task_trace"] = sc.add_line_segments(
+            "/camera/task/trace", np.zeros((1, 2, 3)), NO_RISK_COLOR, thickness=0.004, visible=False
+        )
+        h["constraint"] = sc.add_line_segments(
+            "/camera/constraint", np.zeros((1, 2, 3)), CONSTRAINT_COLORS["held"], thickness=0.004, visible=False
+        )
+        h["constraint_label"] = sc.add_label(
+            "/camera/constraint_label", "", font_screen_scale=0.8, anchor="top-left", visible=False
+        )
         self._h = SceneHandles(**h)
         # Keep the robot upright: its base's +z (the first joint's axis) is up in the camera frame.
         up = T_a[:3, :3] @ np.array([0.0, 0.0, 1.0])
@@ -301,6 +332,9 @@ class Viewer:
                 hint="Fiducial and check-point residual vectors drawn this many times longer",
             )
             self.gui_reg_view = gui.add_button("View the bone", hint="Frame the registered bone")
+
+        with gui.add_folder("Motion", order=4):
+            self.gui_motion = gui.add_markdown("No task.")
 
         @self.gui_magnification.on_update
         def _(_event) -> None:
@@ -611,6 +645,7 @@ class Viewer:
             ("regions", self._plan_regions),
             ("tool", self._plan_tool),
             ("mode", self._plan_mode),
+            ("motion", self._plan_motion),
         ):
             try:  # computing: nothing is sent yet
                 ops = plan(state)
@@ -740,6 +775,93 @@ class Viewer:
             partial(_assign, h.mode_lamp, color=MODE_COLORS.get(mode, (90, 90, 90))),
         ]
 
+    def _plan_motion(self, s: dict) -> list[Callable[[], None]]:
+        """The current task's path and trace, and the teleoperation's constraint (nothing without
+        the runtime's motion controller)."""
+        motion = getattr(self.runtime, "motion", None)
+        return [] if motion is None else self._plan_task(motion) + self._plan_constraint(motion)
+
+    def _plan_task(self, motion) -> list[Callable[[], None]]:
+        h, ops = self._h, []
+        task = motion.current_task() or self._task_shown  # a finished task stays drawn until the next runs
+        if task is None:
+            return []
+        if task is not self._task_shown:
+            self._task_shown, self._trace_read_at = task, -np.inf
+        tid = getattr(task, "id", None)
+        path = np.asarray(task.path_camera, dtype=float).reshape(-1, 3)
+        if self._changed("motion", "path", tid, len(path)) and len(path) >= 2:
+            ops.append(
+                partial(_assign, h.task_path, points=(polyline_segments(path) * MM).astype(np.float32), visible=True)
+            )
+        state = getattr(task, "state", None)
+        now = time.monotonic()
+        # The trace at a few Hz; once the task is over, read one last time and then left alone.
+        over = state in self.FINAL_TASK_STATES and self._last["motion"].get("trace_final") == (tid, state)
+        if over or now - self._trace_read_at < 1.0 / self.TRACE_HZ:
+            return ops
+        self._trace_read_at = now
+        trace = task.trace()
+        measured, errors = trace["measured_mm"], trace["error_mm"]
+        if not self._changed("motion", "trace", tid, len(measured), state):
+            return ops
+        if state in self.FINAL_TASK_STATES:
+            self._last["motion"]["trace_final"] = (tid, state)
+        segs, colors = trace_segments(measured, errors)
+        if len(segs):
+            ops.append(
+                partial(_assign, h.task_trace, points=(segs * MM).astype(np.float32), colors=colors, visible=True)
+            )
+        else:
+            ops.append(partial(_assign, h.task_trace, visible=False))
+        ops.append(partial(_assign, self.gui_motion, content=task_markdown(task, errors)))
+        return ops
+
+    def _plan_constraint(self, motion) -> list[Callable[[], None]]:
+        """In tele-surgical mode, the constraint when it acts: the regions it names highlighted, an
+        arrow at the tool along the nearest one's normal. Hidden otherwise."""
+        h, ops = self._h, []
+        status = motion.teleop_status() if self.runtime.supervisor.mode.value == "tele_surgical" else {}
+        c = status.get("constraint") or {}
+        kind = c.get("status")
+        active = tuple(sorted(c.get("active") or ())) if kind in ("constrained", "held") else ()
+        if self._changed("motion", "active", active, self._regions_version):
+            ops.append(partial(self._highlight_regions, set(active)))
+        tool = self.runtime.supervisor.tool_position() if active else None
+        arrow, region = None, None
+        if tool is not None:
+            found = nearest_region([r for r in (self._regions_drawn or []) if r.name in active], np.asarray(tool))
+            if found is not None:
+                region = found[0]
+                arrow = constraint_arrow(np.asarray(tool, dtype=float), region)
+        if arrow is None:
+            if self._changed("motion", "arrow", None):
+                ops += [partial(_assign, x, visible=False) for x in (h.constraint, h.constraint_label)]
+            return ops
+        # To a tenth of a millimetre: tracking jitter does not resend the arrow every frame.
+        if self._changed("motion", "arrow", np.round(arrow, 1), kind, active):
+            color = np.array(CONSTRAINT_COLORS[kind], dtype=np.uint8)
+            power = "" if c.get("power_enabled", True) else ", tool power OFF"
+            ops.append(
+                partial(_assign, h.constraint, points=(arrow[None] * MM).astype(np.float32), colors=color, visible=True)
+            )
+            ops.append(
+                partial(
+                    _assign,
+                    h.constraint_label,
+                    position=arrow[1] * MM,
+                    text=f"{kind} by {', '.join(active)}{power}",
+                    visible=True,
+                )
+            )
+        return ops
+
+    def _highlight_regions(self, active: set[str]) -> None:
+        """The drawn regions named in ``active`` in the highlight colour, the others in their own
+        (runs inside the frame, after a redraw of the regions planned in the same frame)."""
+        for region, handle in zip(self._regions_drawn or [], self._region_handles, strict=False):
+            handle.color = REGION_ACTIVE_COLOR if region.name in active else REGION_COLOR
+
     # --------------------------------------------------------------------------------- loop
     def _part_failed(self, part: str, exc: BaseException) -> None:
         """Forget what ``part`` sent (it is resent in full once it works) and log the failure being
@@ -822,6 +944,26 @@ def registration_markdown(label: str, payload: dict, d: RegistrationDrawing) -> 
     green, red = d.thresholds_mm
     lines.append(f"Colour: green < {green:.2f} mm → amber → red > {red:.2f} mm; grey: excluded")
     return "  \n".join(lines)
+
+
+def task_markdown(task, errors: Sequence[float | None]) -> str:
+    """The panel's line about the task drawn: id, name, state and phase, progress, and the tracking
+    error over its trace (RMS, max, samples)."""
+    e = np.array([v for v in errors if v is not None], dtype=float)
+    e = e[np.isfinite(e)]
+    name = getattr(task, "name", "") or ""
+    phase = getattr(task, "phase", None)
+    progress = getattr(task, "progress", None)
+    head = f"**Task {_md_escape(str(getattr(task, 'id', '?')))}**" + (f" {_md_escape(name)}" if name else "")
+    head += f" ({_md_escape(str(getattr(task, 'state', '?')))}" + (f", {_md_escape(str(phase))}" if phase else "") + ")"
+    if isinstance(progress, int | float):
+        head += f" {100 * progress:.0f} %"
+    err = (
+        f"tracking error RMS {np.sqrt(np.mean(e**2)):.3f} mm, max {e.max():.3f} mm over {len(e)} samples"
+        if len(e)
+        else "no tracking samples yet"
+    )
+    return f"{head}  \n{err}  \nPath blue; trace green → amber → red at ≥ 0.8 mm"
 
 
 def _same(a, b) -> bool:

@@ -69,7 +69,8 @@ function yAxis(g, scale, w) {
   }
 }
 
-// series: [{name, color, points: [[x, y], ...]}]; opts: {logY, xLabel, yLabel, integerX}
+// series: [{name, color, points: [[x, y], ...]}]; opts: {logY, xLabel, yLabel, integerX, empty,
+// dots (default true: a circle with its value per point; false for long series, e.g. a trace)}
 export function lineChart(svg, series, opts = {}) {
   const { g, w, h } = frame(svg, opts);
   const pts = series.flatMap((s) => s.points);
@@ -97,6 +98,7 @@ export function lineChart(svg, series, opts = {}) {
   for (const s of series) {
     const d = s.points.map((p, i) => `${i ? "L" : "M"}${x(p[0]).toFixed(1)},${scale.y(p[1]).toFixed(1)}`).join("");
     node("path", { d, fill: "none", stroke: s.color, "stroke-width": 2, class: "series" }, g);
+    if (opts.dots === false) continue;
     for (const p of s.points) {
       const c = node("circle", { cx: x(p[0]), cy: scale.y(p[1]), r: 3.5, fill: s.color, class: "point" }, g);
       c.dataset.x = p[0];

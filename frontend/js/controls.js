@@ -1,6 +1,7 @@
 // Which controls are enabled, from the role (data-may), the mode and what runs now, and the
 // stepper's done/current marks. Every feature calls updateControls() after it changes the state.
 import { $, $$ } from "./dom.js";
+import { updateMotionControls } from "./motion.js";
 import { updateRegistrationControls } from "./registration.js";
 import { S, may, whoMay } from "./state.js";
 
@@ -52,6 +53,7 @@ export function updateControls() {
   $("#export-result").disabled = !S.result;
   updateStepper();
   updateRegistrationControls(); // the registration step's own conditions, after the role's
+  updateMotionControls(); // the task panel's
 }
 
 function isInForce() {

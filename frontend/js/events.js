@@ -4,9 +4,11 @@ import { loadAuditSoon } from "./audit.js";
 import { refreshMode, refreshModeSoon, showMode, showTool } from "./banner.js";
 import { refreshPoses, refreshPosesSoon, showCaptureState } from "./capture.js";
 import { $, notify } from "./dom.js";
+import { onTaskEvent } from "./motion.js";
 import { refreshInForce as refreshRegistrationInForce } from "./registration.js";
 import { drawConvergence, loadResult, startSolveView } from "./solve.js";
 import { S } from "./state.js";
+import { onTeleopRefused, showTeleop } from "./teleop.js";
 
 export function connectEvents() {
   const proto = location.protocol === "https:" ? "wss://" : "ws://";
@@ -61,6 +63,9 @@ function onEvent(ev) {
       }
       else if (ev.state === "failed") { $("#solve-status").textContent = `failed: ${ev.reason}`; }
       break;
+    case "task": onTaskEvent(ev); break;
+    case "teleop": showTeleop(ev); break;
+    case "teleop_refused": onTeleopRefused(ev); break;
     case "dropped": refreshMode(); refreshPosesSoon(); break;
     default: break;
   }

@@ -7,6 +7,7 @@ import { wireCapture } from "./capture.js";
 import { $ } from "./dom.js";
 import { connectEvents } from "./events.js";
 import { wireInspection } from "./inspection.js";
+import { wireMotion } from "./motion.js";
 import { previewLoop } from "./preview.js";
 import { wireRegistration } from "./registration.js";
 import { wireReview } from "./review.js";
@@ -14,6 +15,7 @@ import { loadSessions, wireSessions } from "./sessions.js";
 import { drawConvergence, wireSolve } from "./solve.js";
 import { S } from "./state.js";
 import { showTab, wireTabs } from "./tabs.js";
+import { wireTeleop } from "./teleop.js";
 
 async function signIn(token) {
   S.token = token.trim();
@@ -60,6 +62,8 @@ function wire() {
   wireActivate();
   wireInspection();
   wireRegistration();
+  wireMotion();
+  wireTeleop();
 }
 
 wire();

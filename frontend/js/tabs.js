@@ -1,10 +1,12 @@
-// The tabs (calibration, registration, inspection, 3D scene, audit): which body shows, the viewer's iframes
+// The tabs (calibration, registration, inspection, motion, 3D scene, audit): which body shows, the viewer's iframes
 // loaded on first show, and what each tab refreshes when it is opened.
 import { loadAudit } from "./audit.js";
 import { refreshPoses } from "./capture.js";
 import { $, $$ } from "./dom.js";
+import { refreshMotion } from "./motion.js";
 import { refreshRegistration } from "./registration.js";
 import { S } from "./state.js";
+import { refreshTeleop } from "./teleop.js";
 
 export function showTab(name) {
   S.tab = name;
@@ -18,6 +20,7 @@ export function showTab(name) {
   if (name === "inspection") refreshPoses();
   if (name === "audit") loadAudit();
   if (name === "registration") refreshRegistration();
+  if (name === "motion") { refreshMotion(); refreshTeleop(); }
 }
 
 export function wireTabs() {
