@@ -321,6 +321,7 @@ export function updateMotionControls() {
 // On opening the tab: the newest task (if one runs, or none is shown yet) and the simulated
 // patient's targets (for a path on the model).
 export async function refreshMotion() {
+  drawErrorPlot();
   try {
     const { tasks } = await api("/tasks");
     const running = tasks.find((t) => t.state === "running" || t.state === "paused");

@@ -115,10 +115,11 @@ class LiveService:
         )
 
 
-def start_service(data_dir: Path, log: Path) -> LiveService:
-    """Start the server and, while it boots, create one token per role with ``hybridcal token create``
-    (concurrently: the CLI's migrations take a file lock); return once API and viewer answer."""
-    server = Server(data_dir, log=log).start()
+def start_service(data_dir: Path, log: Path, env: dict[str, str] | None = None) -> LiveService:
+    """Start the server (``env``: added to its environment, e.g. ``{"HYBRIDCAL_CLOCK": "stepped"}``)
+    and, while it boots, create one token per role with ``hybridcal token create`` (concurrently: the
+    CLI's migrations take a file lock); return once API and viewer answer."""
+    server = Server(data_dir, log=log, env=env).start()
     try:
         with ThreadPoolExecutor(len(ROLES)) as pool:
             tokens = dict(zip(ROLES, pool.map(lambda role: create_token(data_dir, role), ROLES), strict=True))

@@ -60,8 +60,18 @@ def auth(token: str) -> dict[str, str]:
 class Server:
     """One ``hybridcal serve --sim`` process (and its children, in their own process group)."""
 
-    def __init__(self, data_dir: Path, *, port: int | None = None, viewer_port: int | None = None, log: Path):
+    def __init__(
+        self,
+        data_dir: Path,
+        *,
+        port: int | None = None,
+        viewer_port: int | None = None,
+        log: Path,
+        env: dict[str, str] | None = None,
+    ):
+        """``env``: variables added to the server's environment (e.g. ``HYBRIDCAL_CLOCK=stepped``)."""
         self.data_dir = Path(data_dir)
+        self.env = {**ENV, **(env or {})}
         self.port = port if port is not None else free_port()
         self.viewer_port = viewer_port if viewer_port is not None else free_port()
         self.log_path = log
@@ -80,7 +90,7 @@ class Server:
         args += ["--data-dir", str(self.data_dir)]
         self._log = open(self.log_path, "ab")
         self.proc = subprocess.Popen(
-            [*HYBRIDCAL, *args], env=ENV, stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True
+            [*HYBRIDCAL, *args], env=self.env, stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True
         )
         return self
 
