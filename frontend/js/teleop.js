@@ -179,6 +179,7 @@ export function wireTeleop() {
   pad.addEventListener("pointerdown", (e) => {
     if (e.button !== 0 || pad.disabled) return;
     e.preventDefault();
+    pad.focus(); // the keys move while it is held: they must not go to a field typed in before
     T.pointerHeld = true;
     T.padLast = [e.clientX, e.clientY];
     setClass(pad, "deadman held");

@@ -26,6 +26,8 @@ from calib_core.simulate import SimulationConfig, simulate
 from .browser_support import LiveService, shot, start_service, wait_tracking_settled
 
 RUN_TIMEOUT_MS = 60_000  # a task of a few mm at a few mm/s, with its placing and approach
+PATH_STEP_MM = (0.0, 0.0, 6.0)  # the task's line from the tool (camera frame)
+SPEED_MM_S = 3.0
 
 
 @pytest.fixture(scope="module")
@@ -107,4 +109,122 @@ def test_path_files_are_read_or_refused_with_their_reason(stepped_service, page,
     expect(page.locator("#task-path-info")).to_contain_text(
         f"line to {name}: 2 points, 10.0 mm, model frame (from {entry}"
     )
+    assert not _real_errors(console_errors), console_errors
+
+
+def _tool(svc: LiveService) -> np.ndarray:
+    with svc.api("observer") as api:
+        return np.asarray(api.get("/tool").json()["position_mm"], dtype=float)
+
+
+def _numbers(text: str) -> list[float]:
+    return [float(v) for v in re.findall(r"-?\d+(?:\.\d+)?", text)]
+
+
+def test_a_task_planned_and_run_through_the_page_reaches_done_with_its_tracking_error(
+    stepped_service, page, expect, console_errors
+):
+    svc = stepped_service
+    _standby(svc)
+    _sign_in(page, svc, "surgeon", expect)
+    page.click(".tab[data-tab='motion']")
+    # Refusals are shown with the service's reason: out of reach (422).
+    far = _tool(svc) + [3000.0, 0.0, 0.0]
+    page.set_input_files(
+        "#task-file", _file("far.json", json.dumps({"frame": "camera", "points": [far.tolist(), (far + 5).tolist()]}))
+    )
+    page.click("#task-plan")
+    expect(page.locator("#task-plan-status")).to_contain_text("cannot be planned (HTTP 422)")
+
+    # A short line from where the tool is (camera frame), as a CSV file.
+    start = _tool(svc)
+    line = [start + f * np.array(PATH_STEP_MM) for f in np.linspace(0.0, 1.0, 5)]
+    csv = "x,y,z\n" + "\n".join(",".join(f"{v:.3f}" for v in p) for p in line)
+    page.set_input_files("#task-file", _file("line.csv", csv))
+    page.fill("#task-speed", str(SPEED_MM_S))
+    page.fill("#task-name", "browser line")
+    page.click("#task-plan")
+    expect(page.locator("#task-plan-status")).to_contain_text("planned:", timeout=RUN_TIMEOUT_MS)
+    tid = int(re.search(r"Task (\d+) planned", page.locator("#task-plan-status").text_content()).group(1))
+    # Start outside active is refused with the reason (409), shown.
+    page.click("#task-start")
+    expect(page.locator("#task-run-status")).to_contain_text("start refused")
+    page.locator(".mode-req[data-target='active']").click()
+    expect(page.locator("#banner")).to_have_class("active")
+    page.click("#task-start")
+    expect(page.locator("#task-state")).to_contain_text("done", timeout=RUN_TIMEOUT_MS)
+    expect(page.locator("#task-progress")).to_have_text("100 %")
+    with svc.api("surgeon") as api:
+        task = api.get(f"/tasks/{tid}").json()
+    e = task["tracking_error_mm"]
+    assert task["state"] == "done" and e["samples"] > 0, task
+    # The page's numbers are the service's, and the plot holds the samples.
+    expect(page.locator("#task-error")).to_have_text(f"{e['rms']:.3f} · {e['max']:.3f} mm ({e['samples']} samples)")
+    plotted = int(page.locator("#task-error-plot").get_attribute("data-samples"))
+    assert plotted > 0
+    expect(page.locator("#task-error-plot path.series")).to_have_count(1)
+    shot(page, "done")
+    print(
+        f"task {tid}: tracking error RMS {e['rms']:.3f} mm, max {e['max']:.3f} mm, "
+        f"{e['samples']} samples; plotted {plotted}"
+    )
+    _standby(svc)
+    assert not _real_errors(console_errors), console_errors
+
+
+def test_teleoperation_moves_while_the_deadman_is_held_and_holds_when_released(
+    stepped_service, page, expect, console_errors
+):
+    svc = stepped_service
+    _standby(svc)
+    _sign_in(page, svc, "surgeon", expect)
+    page.click(".tab[data-tab='motion']")
+    pad = page.locator("#deadman")
+    # Outside tele-surgical the page sends nothing and says why.
+    pad.hover()
+    page.mouse.down()
+    expect(page.locator("#teleop-refused")).to_contain_text("not in tele-surgical mode")
+    page.mouse.up()
+
+    page.click("#takeover")
+    expect(page.locator("#banner")).to_have_class("tele_surgical")
+    # The scale changes only while clutched: refused (409) with the reason, then taken.
+    page.fill("#teleop-scale", "0.5")
+    page.click("#teleop-set-scale")
+    expect(page.locator("#teleop-refused")).to_contain_text("HTTP 409")
+    page.click("#clutch")
+    expect(page.locator("#teleop-engaged")).to_contain_text("clutch in")
+    page.click("#teleop-set-scale")
+    expect(page.locator("#teleop-engaged")).to_contain_text("scale 0.5")
+    page.click("#clutch")
+    expect(page.locator("#teleop-engaged")).to_contain_text("clutch out")
+
+    # Hold the pad, press W (+x): the commanded tool position moves along x.
+    pad.hover()
+    page.mouse.down()
+    expect(page.locator("#teleop-engaged")).to_contain_text("ENGAGED")
+    x0 = _numbers(page.locator("#teleop-commanded").text_content())[0]
+    page.keyboard.down("KeyW")
+    page.wait_for_function(
+        "x0 => { const t = document.querySelector('#teleop-commanded').textContent; return parseFloat(t) > x0 + 1.0; }",
+        arg=x0,
+        polling=100,
+        timeout=30_000,
+    )
+    page.keyboard.up("KeyW")
+    page.mouse.up()
+    # Released: held, not engaged; the commanded position stays.
+    expect(page.locator("#teleop-engaged")).to_contain_text("not engaged")
+    expect(page.locator("#teleop-hold")).not_to_have_text("—")
+    with svc.api("surgeon") as api:
+        held = api.get("/teleop").json()
+        assert not held["engaged"] and held["hold_reason"], held
+        page.wait_for_timeout(500)
+        later = api.get("/teleop").json()
+    np.testing.assert_allclose(later["commanded_mm"], held["commanded_mm"], atol=1e-6)
+    assert held["commanded_mm"][0] > x0 + 1.0
+    sent = page.locator("#teleop-sent").text_content()
+    shot(page, "held")
+    print(f"teleop: commanded x {x0:.2f} -> {held['commanded_mm'][0]:.2f} mm; {sent}")
+    _standby(svc)
     assert not _real_errors(console_errors), console_errors
