@@ -35,6 +35,7 @@ PERMISSIONS: dict[str, frozenset[str]] = {
     "register": frozenset({"surgeon", "admin"}),  # bone models, registrations of the anatomy and their decision
     "sim_truth": frozenset({"admin"}),  # the simulator's ground truth (GET /sim/truth, --sim only)
     "pointer": frozenset({"surgeon", "technician", "admin"}),  # pivot-calibrate and digitise with the pointer
+    "tasks": frozenset({"surgeon", "admin"}),  # plan, start, pause and abort tasks in active
 }
 
 

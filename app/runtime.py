@@ -32,6 +32,7 @@ import numpy as np
 
 from app.events import EventHub
 from app.hardware import Hardware, make_hardware, simulator_truth
+from app.motion.controller import MotionController
 from app.services.audit import AuditStore
 from app.settings import Settings
 from app.stepped import InProcessTracking, SteppedClock
@@ -108,6 +109,15 @@ class Runtime:
         if self.stepped:
             self.pose_age_budget = initial
         self.supervisor.add_listener(self._stop_when_motion_stops)
+        self.motion = MotionController(
+            model=self.robot,
+            supervisor=self.supervisor,
+            device=self.hardware.robot,
+            clock=self.clock,
+            measurement=self._tool_measurement,
+            publish=self.hub.publish,
+            margin_mm=self.supervisor.config.margins.exit_mm,
+        )
         self._stop = threading.Event()
         self._lifecycle = threading.Lock()  # start's last step against stop
         self._first_frame = threading.Event()
@@ -249,6 +259,14 @@ class Runtime:
             return None
         return tp.T_camera_platform
 
+    def _tool_measurement(self) -> tuple[np.ndarray, float] | None:
+        """The tool point (3,) camera frame, mm, of the last valid tracked frame and its capture time."""
+        tp = self.last_track
+        if tp is None or not tp.valid:
+            return None
+        T = tp.T_camera_platform
+        return T[:3, :3] @ self.robot.tool_point + T[:3, 3], tp.timestamp
+
     def _observe_track(self, tp: TrackedPose) -> None:
         now = self.clock()
         prev = self.last_track
@@ -309,6 +327,7 @@ class Runtime:
             if beat is not None:
                 self.supervisor.observe_handles(*beat)
             self.supervisor.tick()
+            self.motion.tick()  # tasks and teleoperation, after the supervisor has judged this tick
             self.mode_status()  # refresh the snapshot GET /mode answers from
             now = self.clock()
             if now - self._last_tool_event >= 1.0 / TOOL_EVENT_HZ:

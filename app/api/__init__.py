@@ -17,6 +17,7 @@ from .routes import (
     health,
     mode,
     models,
+    motion,
     pointer,
     regions,
     registrations,
@@ -43,5 +44,6 @@ for module in (health, mode, calibrations, capture, tracking, regions, audit, vi
     api_router.include_router(module.router)
 for module in (models, registrations, sim, pointer):  # the registration of the anatomy, and its pointer
     api_router.include_router(module.router)
+api_router.include_router(motion.router)  # tasks and teleoperation
 
 __all__ = ["api_router"]

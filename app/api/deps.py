@@ -71,6 +71,7 @@ CanEditRegions = Annotated[Principal, Depends(require("regions"))]
 CanView = Annotated[Principal, Depends(require("view"))]
 CanRegister = Annotated[Principal, Depends(require("register"))]
 CanSeeSimTruth = Annotated[Principal, Depends(require("sim_truth"))]
+CanRunTasks = Annotated[Principal, Depends(require("tasks"))]
 
 
 def _app_state(name: str):

@@ -746,3 +746,96 @@ class SimPointerOut(Out):
     tip_camera_mm: list[float]  # where the tip now is (the truth)
     T_camera_pointer: Matrix4
     in_view: bool  # every corner of the board inside both images
+
+
+# ============================================================================== motion (contract §10)
+MAX_TASK_POINTS = 5000
+
+
+class TaskIn(Strict):
+    """``POST /tasks``: a tool-tip path in the model (CT) or camera frame, mm."""
+
+    frame: Literal["model", "camera"]
+    points: Annotated[list[Vec3], Field(min_length=2, max_length=MAX_TASK_POINTS)]
+    speed_mm_s: Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0, le=20)] = 2.0
+    # The tool axis during the task (the points' frame); default: the arm's present pitch turned to the path.
+    approach: Vec3 | None = None
+    closed_loop: bool = True  # False: the model alone (the open-loop comparison)
+    name: Annotated[str, Field(max_length=200)] = ""
+
+
+class TrackingErrorOut(Out):
+    rms: float | None
+    max: float | None
+    samples: int
+
+
+class TaskOut(Out):
+    id: int
+    name: str
+    state: Literal["planned", "running", "paused", "done", "aborted"]
+    phase: Literal["placing", "approaching", "following"] | None
+    progress: float
+    tracking_error_mm: TrackingErrorOut
+    reason: str
+    frame: Literal["model", "camera"]
+    speed_mm_s: float
+    closed_loop: bool
+    length_mm: float
+    segments: int
+    segment: int
+    approach_camera: list[float]
+    calibration_id: str
+    registration_id: str | None
+    power_enabled: bool
+    created_by: str
+    created_at: str
+    path_camera: list[list[float]] | None = None
+
+
+class TaskListOut(Out):
+    tasks: list[TaskOut]
+
+
+class TaskTraceOut(Out):
+    t: list[float]
+    measured_mm: list[list[float]]
+    target_mm: list[list[float]]
+    error_mm: list[float]
+
+
+class TeleopIn(Strict):
+    """``POST /teleop``: the hand's motion since the last message (mm, camera frame)."""
+
+    seq: Annotated[int, Field(strict=True, ge=0)]
+    delta_mm: Annotated[
+        list[Annotated[float, Field(strict=True, allow_inf_nan=False, ge=-50, le=50)]],
+        Field(min_length=3, max_length=3),
+    ] = [0.0, 0.0, 0.0]
+    deadman: bool
+    clutch: bool = False
+
+
+class TeleopScaleIn(Strict):
+    scale: Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0.05, le=1.0)]
+
+
+class ConstraintOut(Out):
+    status: Literal["free", "constrained", "held"]
+    active: list[str]
+    power_enabled: bool
+
+
+class TeleopOut(Out):
+    mode: str
+    engaged: bool
+    deadman: bool
+    clutch: bool
+    scale: float
+    hold_reason: str | None
+    commanded_mm: list[float] | None
+    limited: list[str]
+    nearest_region: str | None
+    distance_mm: float | None
+    constraint: ConstraintOut | None
+    seq: int | None

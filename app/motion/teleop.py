@@ -105,6 +105,19 @@ class Teleop:
         return self._engaged
 
     @property
+    def deadman(self) -> bool:
+        return self._deadman
+
+    @property
+    def clutch(self) -> bool:
+        return self._clutch
+
+    @property
+    def seq(self) -> int | None:
+        """The last accepted message's sequence number."""
+        return self._seq
+
+    @property
     def position(self) -> Array:
         return self._pos.copy()
 

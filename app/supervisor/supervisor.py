@@ -576,6 +576,23 @@ class Supervisor:
         priority = "high" if name in HIGH_PRIORITY_ALARMS else "medium"
         self.alarms = [a for a in self.alarms if a.name != name] + [Alarm(name, priority, now, why, wall_time=wall)]
 
+    def note(self, event_label: str, *, actor: str, reason: str) -> Outcome:
+        """Record something the robot did that is not a mode event (a task started, paused,
+        aborted, done) in the audit log, accepted and mode unchanged, with the last guards."""
+        with self._lock:
+            mode = self._mode
+            self.audit.append(
+                time=datetime.fromtimestamp(self.wall_clock(), UTC).isoformat(),
+                clock=self.clock(),
+                actor=actor,
+                event=event_label,
+                **{"from": mode.value, "to": mode.value},
+                accepted=True,
+                reason=reason,
+                guards=self._last_guards,
+            )
+            return Outcome(True, mode, mode, reason, self._last_guards)
+
     def _log_only(self, event_label: str, actor: str, why: str) -> Outcome:
         """Log a request that is not an event of the table (unknown target, ``fault``) as refused."""
         guards = self.guard_values(entering=self._mode is not Mode.ACTIVE)

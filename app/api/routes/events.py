@@ -3,10 +3,15 @@
 from __future__ import annotations
 
 import asyncio
+import json
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
+from pydantic import ValidationError
 
 from app.api.deps import bearer_token, principal_of
+from app.api.schemas import TeleopIn
+from app.errors import ServiceError
+from calib_core.errors import HybridCalError
 
 router = APIRouter(tags=["events"])
 
@@ -30,7 +35,7 @@ async def events(ws: WebSocket):
     await ws.accept()
     hub = ws.app.state.hub
     subscriber, queue = hub.subscribe()
-    gone = asyncio.ensure_future(_until_disconnect(ws))
+    gone = asyncio.ensure_future(_until_disconnect(ws, principal, queue))
     gone.add_done_callback(lambda _: _wake(queue))
     try:
         await ws.send_json({"type": "hello", "role": principal.role, "mode": ws.app.state.runtime.mode_status()})
@@ -57,10 +62,50 @@ def _wake(queue: asyncio.Queue) -> None:
         pass
 
 
-async def _until_disconnect(ws: WebSocket) -> None:
-    """Read (and ignore) what the client sends, until the connection closes."""
+async def _until_disconnect(ws: WebSocket, principal, queue: asyncio.Queue) -> None:
+    """Read what the client sends until the connection closes: teleop messages (contract §10) are
+    applied; anything else is ignored. A refused teleop message is answered on the stream."""
     try:
-        while (await ws.receive())["type"] != "websocket.disconnect":
-            pass
+        while True:
+            message = await ws.receive()
+            if message["type"] == "websocket.disconnect":
+                return
+            text = message.get("text")
+            if text and '"teleop"' in text:
+                reply = _teleop(ws, principal, text)
+                if reply is not None:
+                    try:
+                        queue.put_nowait(reply)
+                    except asyncio.QueueFull:
+                        pass
     except (WebSocketDisconnect, RuntimeError):  # already closed
         pass
+
+
+def _teleop(ws: WebSocket, principal, text: str) -> dict | None:
+    """Apply one ``{"type": "teleop", ...}`` message (on the event loop, as ``POST /teleop``);
+    None when applied, else the refusal to send back."""
+    try:
+        data = json.loads(text)
+    except ValueError:
+        return {"type": "teleop_refused", "seq": None, "reason": "not JSON"}
+    if not isinstance(data, dict) or data.get("type") != "teleop":
+        return None
+    seq = data.get("seq")
+    if not principal.may("takeover"):
+        return {"type": "teleop_refused", "seq": seq, "reason": f"the role {principal.role} may not teleoperate"}
+    try:
+        body = TeleopIn(**{k: v for k, v in data.items() if k != "type"})
+        ws.app.state.runtime.motion.teleop_message(
+            seq=body.seq, delta_mm=body.delta_mm, deadman=body.deadman, clutch=body.clutch
+        )
+    except ValidationError as exc:
+        return {"type": "teleop_refused", "seq": seq, "reason": _first_error(exc)}
+    except (ServiceError, HybridCalError) as exc:
+        return {"type": "teleop_refused", "seq": seq, "reason": str(exc)}
+    return None
+
+
+def _first_error(exc: ValidationError) -> str:
+    e = exc.errors()[0]
+    return f"{'.'.join(str(x) for x in e['loc'])}: {e['msg']}"

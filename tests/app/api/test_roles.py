@@ -166,6 +166,16 @@ MUTATIONS: dict[tuple[str, str], Mutation] = {
     ("POST", "/sim/pointer"): Mutation(
         "pointer", "POST", 200, lambda s: "/sim/pointer", {"touch_camera_mm": [0.0, 0.0, 800.0]}
     ),
+    # Past the role check, a path whose points coincide is the core's 422; an unknown task a 404;
+    # teleoperation outside tele_surgical a 409.
+    ("POST", "/tasks"): Mutation(
+        "tasks", "POST", 422, lambda s: "/tasks", {"frame": "camera", "points": [[0, 0, 800], [0, 0, 800]]}
+    ),
+    ("POST", "/tasks/{task_id}/start"): Mutation("tasks", "POST", 404, lambda s: "/tasks/999999/start"),
+    ("POST", "/tasks/{task_id}/pause"): Mutation("tasks", "POST", 404, lambda s: "/tasks/999999/pause"),
+    ("POST", "/tasks/{task_id}/abort"): Mutation("tasks", "POST", 404, lambda s: "/tasks/999999/abort"),
+    ("POST", "/teleop"): Mutation("takeover", "POST", 409, lambda s: "/teleop", {"seq": 0, "deadman": False}),
+    ("PUT", "/teleop/scale"): Mutation("takeover", "PUT", 409, lambda s: "/teleop/scale", {"scale": 0.5}),
 }
 ADMIN_GETS = {"/sim/truth": "sim_truth"}  # GETs that need more than "read": their action
 
@@ -197,6 +207,13 @@ def svc(service) -> Service:
     assert (
         service.post(f"/registrations/{service.state['registration']}/accept").status_code == 200
     )  # GET /registration
+    # A planned task (GET /tasks/{id} and its trace): the calibration in force, a short path at the tool.
+    assert service.post(f"/calibrations/{service.state['solvable']}/activate").status_code == 200
+    tool = service.get("/tool").json()["position_mm"]
+    path = [tool, [tool[0] + 5.0, tool[1], tool[2]]]
+    r = service.post("/tasks", json={"frame": "camera", "points": path})
+    assert r.status_code == 201, r.text
+    service.state["task"] = r.json()["id"]
     return service
 
 
@@ -235,6 +252,7 @@ def _get_paths(svc: Service) -> list[str]:
         "rid": str(rid),
         "model_id": str(svc.state["model"]),
         "reg_id": str(svc.state["registration"]),
+        "task_id": str(svc.state["task"]),
     }
     out = []
     for method, path in svc.operations():
@@ -292,7 +310,7 @@ def test_each_endpoint_checks_its_own_action(svc, action):
 
 # ------------------------------------------------------------------------------------- 401
 def _all_paths(svc: Service) -> list[tuple[str, str]]:
-    values = {"sid": EMPTY_SESSION, "index": "0", "rid": "1", "model_id": "1", "reg_id": "1"}
+    values = {"sid": EMPTY_SESSION, "index": "0", "rid": "1", "model_id": "1", "reg_id": "1", "task_id": "1"}
     out = []
     for method, path in svc.operations():
         if path != API + "/health":
