@@ -801,7 +801,7 @@ class Viewer:
         if over or now - self._trace_read_at < 1.0 / self.TRACE_HZ:
             return ops
         self._trace_read_at = now
-        trace = task.trace()
+        trace = motion.trace(tid)  # a copy, taken under the controller's lock
         measured, errors = trace["measured_mm"], trace["error_mm"]
         if not self._changed("motion", "trace", tid, len(measured), state):
             return ops

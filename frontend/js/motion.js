@@ -301,7 +301,7 @@ export function drawErrorPlot() {
 
 // --------------------------------------------------------------------------------- controls
 export function updateMotionControls() {
-  if (!may("takeover")) return; // the role's own title stays (controls.js)
+  if (!may("tasks")) return; // the role's own title stays (controls.js)
   const t = M.task;
   const set = (sel, disabled, why = "") => {
     const b = $(sel);

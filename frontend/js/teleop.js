@@ -32,6 +32,7 @@ const T = {
   gamepad: null, // the id of the gamepad in use, or null
   inFlight: false, // a POST /teleop (the fallback) is waiting for its answer
   status: null, // GET /teleop body, latest
+  scaleEdited: false, // the scale field holds the operator's value, not yet set
 };
 export const teleopState = T;
 
@@ -146,13 +147,16 @@ export function showTeleop(st) {
   setClass(cons, !c ? "" : c.status === "held" || !c.power_enabled ? "held" : c.status === "constrained" ? "constrained" : "");
   if (st.engaged) setText($("#teleop-refused"), "");
   const scale = $("#teleop-scale");
-  if (document.activeElement !== scale && Number(scale.value) !== st.scale) scale.value = String(st.scale);
+  // The field follows the service's scale unless the operator has typed one not yet set.
+  if (!T.scaleEdited && Number(scale.value) !== st.scale) scale.value = String(st.scale);
 }
 
 async function setScale() {
   const scale = Number($("#teleop-scale").value);
   try {
-    showTeleop(await api("/teleop/scale", { method: "PUT", body: { scale } }));
+    const st = await api("/teleop/scale", { method: "PUT", body: { scale } });
+    T.scaleEdited = false;
+    showTeleop(st);
   } catch (e) {
     showRefused(e instanceof ApiError ? `scale ${scale}: ${e.message} (HTTP ${e.status})` : e.message);
   }
@@ -219,5 +223,6 @@ export function wireTeleop() {
   document.addEventListener("visibilitychange", () => { if (document.visibilityState !== "visible") releaseAll(); });
   $("#clutch").onclick = () => setClutch(!T.clutch);
   $("#teleop-set-scale").onclick = setScale;
+  $("#teleop-scale").addEventListener("input", () => { T.scaleEdited = true; });
   setInterval(tick, SEND_INTERVAL_MS);
 }

@@ -211,6 +211,7 @@ def test_teleoperation_moves_while_the_deadman_is_held_and_holds_when_released(
         polling=100,
         timeout=30_000,
     )
+    rate = page.locator("#teleop-sent").text_content()  # while held: the page's send rate over the last second
     page.keyboard.up("KeyW")
     page.mouse.up()
     # Released: held, not engaged; the commanded position stays.
@@ -223,8 +224,10 @@ def test_teleoperation_moves_while_the_deadman_is_held_and_holds_when_released(
         later = api.get("/teleop").json()
     np.testing.assert_allclose(later["commanded_mm"], held["commanded_mm"], atol=1e-6)
     assert held["commanded_mm"][0] > x0 + 1.0
+    # Every message went over the WebSocket, the release last: the service's seq is the page's count.
     sent = page.locator("#teleop-sent").text_content()
+    assert "(WebSocket)" in sent and held["seq"] == int(sent.split()[0]), (sent, held)
     shot(page, "held")
-    print(f"teleop: commanded x {x0:.2f} -> {held['commanded_mm'][0]:.2f} mm; {sent}")
+    print(f"teleop: commanded x {x0:.2f} -> {held['commanded_mm'][0]:.2f} mm; while held {rate}; in all {sent}")
     _standby(svc)
     assert not _real_errors(console_errors), console_errors
