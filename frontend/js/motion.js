@@ -180,7 +180,9 @@ async function command(verb) {
 // Show ``task`` (a TaskOut). ``fresh``: just planned here (no trace yet).
 export function showTask(task, { fresh = false } = {}) {
   const other = !M.task || M.task.id !== task.id;
+  const ended = !other && !FINAL.has(M.task.state) && FINAL.has(task.state);
   M.task = { ...(other ? {} : M.task), ...task };
+  if (ended) loadTrace(task.id, { replace: true }); // the whole record, not only the ~10 Hz events
   if (other) {
     M.samples = [];
     M.tClock = null;
@@ -198,7 +200,8 @@ export function showTask(task, { fresh = false } = {}) {
   schedulePlot();
 }
 
-async function loadTrace(id) {
+// ``replace``: the trace alone (the task is over: every sample is in it, on the service's times).
+async function loadTrace(id, { replace = false } = {}) {
   let trace;
   try {
     trace = await api(`/tasks/${id}/trace`);
@@ -207,9 +210,10 @@ async function loadTrace(id) {
     return;
   }
   if (!M.task || M.task.id !== id) return; // another task is shown by now
-  const fromTrace = (trace.t || []).map((t, i) => [t, trace.error_mm[i]]).filter((p) => Number.isFinite(p[1]));
+  const t0 = trace.t && trace.t.length ? trace.t[0] : 0; // seconds from the first sample
+  const fromTrace = (trace.t || []).map((t, i) => [t - t0, trace.error_mm[i]]).filter((p) => Number.isFinite(p[1]));
   const last = fromTrace.length ? fromTrace[fromTrace.length - 1][0] : -Infinity;
-  M.samples = [...fromTrace, ...M.samples.filter((p) => p[0] > last)]; // events that came meanwhile
+  M.samples = replace ? fromTrace : [...fromTrace, ...M.samples.filter((p) => p[0] > last)]; // events that came meanwhile
   if (fromTrace.length && M.tClock === null) M.tClock = performance.now() / 1000 - last;
   schedulePlot();
 }
@@ -222,6 +226,7 @@ export function onTaskEvent(ev) {
     showTask(ev);
   }
   if (!M.task || M.task.id !== ev.id) return;
+  if (!FINAL.has(M.task.state) && FINAL.has(ev.state)) loadTrace(ev.id, { replace: true });
   M.task = { ...M.task, ...ev };
   M.lastEvent = ev;
   if (ev.error_mm != null && Number.isFinite(ev.error_mm)) {

@@ -143,7 +143,9 @@ export function showTeleop(st) {
     : `${st.nearest_region}: ${st.distance_mm == null ? "distance unknown" : fmtMm(st.distance_mm, 1) + " mm"}`);
   const c = st.constraint;
   const cons = $("#teleop-constraint");
-  setText(cons, !c ? "—" : `${c.status}${c.active && c.active.length ? ` by ${c.active.join(", ")}` : ""} · tool power ${c.power_enabled ? "on" : "OFF"}`);
+  const limited = st.limited && st.limited.length ? ` · limited: ${st.limited.join(", ")}` : "";
+  setText(cons, !c ? "—" : `${c.status}${c.active && c.active.length ? ` by ${c.active.join(", ")}` : ""}${limited} · ` +
+    `tool power ${c.power_enabled ? "on" : "OFF"}`);
   setClass(cons, !c ? "" : c.status === "held" || !c.power_enabled ? "held" : c.status === "constrained" ? "constrained" : "");
   if (st.engaged) setText($("#teleop-refused"), "");
   const scale = $("#teleop-scale");

@@ -126,8 +126,8 @@ STEPPED_SPEEDUP = 4.0  # the robot's motion up to 4x real time, when the machine
 
 @contextmanager
 def running_service(data_dir: Path, **settings) -> Iterator[Service]:
-    settings = {"clock": "stepped", "stepped_speedup": STEPPED_SPEEDUP} | settings
-    s = Settings(data_dir=data_dir, sim=True, viewer_port=0, **settings)
+    settings = {"clock": "stepped", "stepped_speedup": STEPPED_SPEEDUP, "viewer_port": 0} | settings
+    s = Settings(data_dir=data_dir, sim=True, **settings)
     app = create_app(s)
     db = open_database(s.url)
     tokens = {role: create_token(db, role, label_of(role)) for role in ROLES}

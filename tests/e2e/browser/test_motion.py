@@ -20,6 +20,7 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
+from app.motion.tasks import TRACE_SAMPLES
 from calib_core.formats import default_robot, default_robot_description
 from calib_core.simulate import SimulationConfig, simulate
 
@@ -160,8 +161,9 @@ def test_a_task_planned_and_run_through_the_page_reaches_done_with_its_tracking_
     assert task["state"] == "done" and e["samples"] > 0, task
     # The page's numbers are the service's, and the plot holds the samples.
     expect(page.locator("#task-error")).to_have_text(f"{e['rms']:.3f} · {e['max']:.3f} mm ({e['samples']} samples)")
+    # Once it is over the plot is the whole trace (GET /tasks/{id}/trace), not only the ~10 Hz events.
+    expect(page.locator("#task-error-plot")).to_have_attribute("data-samples", str(min(e["samples"], TRACE_SAMPLES)))
     plotted = int(page.locator("#task-error-plot").get_attribute("data-samples"))
-    assert plotted > 0
     expect(page.locator("#task-error-plot path.series")).to_have_count(1)
     shot(page, "done")
     print(
