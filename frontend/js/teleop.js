@@ -11,7 +11,7 @@ import { api, ApiError } from "./api.js";
 import { $, fmtMm, setClass, setText } from "./dom.js";
 import { S, may } from "./state.js";
 
-const SEND_INTERVAL_MS = 15; // ~66 Hz: at least 50 Hz however the timer jitters
+const SEND_INTERVAL_MS = 12; // ~80 Hz idle: still ≥ 50 Hz when a loaded machine makes the timer late (15 ms gave 47 Hz)
 const MAX_DELTA_MM = 50; // per message and axis (the service refuses more)
 const PAD_MM_PER_PX = 0.05; // hand mm per pixel dragged on the pad
 const STICK_DEAD_ZONE = 0.15; // a gamepad stick at rest reads a few per cent

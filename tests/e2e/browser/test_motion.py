@@ -113,6 +113,10 @@ def test_path_files_are_read_or_refused_with_their_reason(stepped_service, page,
     assert not _real_errors(console_errors), console_errors
 
 
+#: The page's message count (the #teleop-sent line) and its clock, ms.
+SENT_AND_NOW = "() => [parseInt(document.querySelector('#teleop-sent').textContent), performance.now()]"
+
+
 def _tool(svc: LiveService) -> np.ndarray:
     with svc.api("observer") as api:
         return np.asarray(api.get("/tool").json()["position_mm"], dtype=float)
@@ -206,6 +210,7 @@ def test_teleoperation_moves_while_the_deadman_is_held_and_holds_when_released(
     page.mouse.down()
     expect(page.locator("#teleop-engaged")).to_contain_text("ENGAGED")
     x0 = _numbers(page.locator("#teleop-commanded").text_content())[0]
+    n0, t0 = page.evaluate(SENT_AND_NOW)
     page.keyboard.down("KeyW")
     page.wait_for_function(
         "x0 => { const t = document.querySelector('#teleop-commanded').textContent; return parseFloat(t) > x0 + 1.0; }",
@@ -213,7 +218,8 @@ def test_teleoperation_moves_while_the_deadman_is_held_and_holds_when_released(
         polling=100,
         timeout=30_000,
     )
-    rate = page.locator("#teleop-sent").text_content()  # while held: the page's send rate over the last second
+    n1, t1 = page.evaluate(SENT_AND_NOW)
+    rate = (n1 - n0) / ((t1 - t0) / 1000)  # messages a second while held (measured, not judged: a shared machine)
     page.keyboard.up("KeyW")
     page.mouse.up()
     # Released: held, not engaged; the commanded position stays.
@@ -230,6 +236,7 @@ def test_teleoperation_moves_while_the_deadman_is_held_and_holds_when_released(
     sent = page.locator("#teleop-sent").text_content()
     assert "(WebSocket)" in sent and held["seq"] == int(sent.split()[0]), (sent, held)
     shot(page, "held")
-    print(f"teleop: commanded x {x0:.2f} -> {held['commanded_mm'][0]:.2f} mm; while held {rate}; in all {sent}")
+    x1 = held["commanded_mm"][0]
+    print(f"teleop: commanded x {x0:.2f} -> {x1:.2f} mm; while held {rate:.0f} Hz ({n1 - n0} messages); {sent}")
     _standby(svc)
     assert not _real_errors(console_errors), console_errors
