@@ -110,6 +110,10 @@ def test_path_files_are_read_or_refused_with_their_reason(stepped_service, page,
     expect(page.locator("#task-path-info")).to_contain_text(
         f"line to {name}: 2 points, 10.0 mm, model frame (from {entry}"
     )
+    # No registration is in force here: the model-frame task is refused (409) with the reason, in place.
+    page.click("#task-plan")
+    expect(page.locator("#task-plan-status")).to_contain_text("cannot be planned (HTTP 409)")
+    expect(page.locator("#task-plan-status")).to_contain_text("registration")
     assert not _real_errors(console_errors), console_errors
 
 
@@ -236,6 +240,13 @@ def test_teleoperation_moves_while_the_deadman_is_held_and_holds_when_released(
     sent = page.locator("#teleop-sent").text_content()
     assert "(WebSocket)" in sent and held["seq"] == int(sent.split()[0]), (sent, held)
     shot(page, "held")
+    # Holding the pad when the window loses focus releases the deadman: held, and it stays held.
+    pad.hover()
+    page.mouse.down()
+    expect(page.locator("#teleop-engaged")).to_contain_text("ENGAGED")
+    page.evaluate("() => window.dispatchEvent(new Event('blur'))")
+    expect(page.locator("#teleop-engaged")).to_contain_text("not engaged · deadman released")
+    page.mouse.up()
     x1 = held["commanded_mm"][0]
     print(f"teleop: commanded x {x0:.2f} -> {x1:.2f} mm; while held {rate:.0f} Hz ({n1 - n0} messages); {sent}")
     _standby(svc)
