@@ -31,22 +31,29 @@ PATH_STEP_MM = (0.0, 0.0, 6.0)  # the task's line from the tool (camera frame)
 SPEED_MM_S = 3.0
 
 
+STEPPED_ENV = {"HYBRIDCAL_CLOCK": "stepped", "HYBRIDCAL_STEPPED_SPEEDUP": "4"}
+
+
+def put_calibration_in_force(svc: LiveService) -> None:
+    """A calibration in force, as a technician over REST: 12 simulated poses, solve, activate."""
+    data = simulate(default_robot(), default_robot_description(), SimulationConfig(n_poses=12, seed=8))
+    with svc.api("technician") as api:
+        sid = api.post("/calibrations").json()["id"]
+        for pose in data.measurements["poses"]:
+            assert api.post(f"/calibrations/{sid}/poses", json=pose).status_code == 201
+        assert api.post(f"/calibrations/{sid}/solve").status_code == 200
+        r = api.post(f"/calibrations/{sid}/activate")
+        assert r.status_code == 200, r.text
+    wait_tracking_settled(svc)
+
+
 @pytest.fixture(scope="module")
 def stepped_service(browser, tmp_path_factory) -> Iterator[LiveService]:
     """``serve --sim`` on the stepped clock, with a calibration in force (technician over REST)."""
     data_dir = tmp_path_factory.mktemp("motion-service")
-    env = {"HYBRIDCAL_CLOCK": "stepped", "HYBRIDCAL_STEPPED_SPEEDUP": "4"}
-    svc = start_service(data_dir, log=data_dir / "server.log", env=env)
+    svc = start_service(data_dir, log=data_dir / "server.log", env=STEPPED_ENV)
     try:
-        data = simulate(default_robot(), default_robot_description(), SimulationConfig(n_poses=12, seed=8))
-        with svc.api("technician") as api:
-            sid = api.post("/calibrations").json()["id"]
-            for pose in data.measurements["poses"]:
-                assert api.post(f"/calibrations/{sid}/poses", json=pose).status_code == 201
-            assert api.post(f"/calibrations/{sid}/solve").status_code == 200
-            r = api.post(f"/calibrations/{sid}/activate")
-            assert r.status_code == 200, r.text
-        wait_tracking_settled(svc)
+        put_calibration_in_force(svc)
         yield svc
     finally:
         svc.server.kill_group()
