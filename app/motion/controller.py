@@ -106,6 +106,9 @@ class MotionController:
         self._teleop_scale = TeleopConfig().scale
         self._teleop_servo: ToolServo | None = None
         self._last_teleop_cmd = None
+        self._teleop_unplaced = False  # the mapping began before the camera placed the tool: rebase it then
+        self._joints_seen: tuple[Array, Array] | None = None
+        self._joints_changed_at = -np.inf  # the last tick the encoders moved
         self._last_event = -1e9
         supervisor.add_listener(self._on_change)
 
@@ -350,6 +353,9 @@ class MotionController:
             dt = 0.0 if self._last_tick is None else min(max(now - self._last_tick, 0.0), 0.05)
             self._last_tick = now
             q, p = self.device.joints()
+            seen = self._joints_seen
+            if seen is None or not (np.array_equal(seen[0], q) and np.array_equal(seen[1], p)):
+                self._joints_seen, self._joints_changed_at = (q, p), now
             for servo in (self._servo, self._teleop_servo):
                 if servo is not None:
                     servo.observe_joints(now, q, p)
@@ -522,8 +528,12 @@ class MotionController:
             tele.fault(now, "no calibration in force")
         elif not servo.initialised:
             tele.fault(now, "waiting for the camera's first measurement of the tool")
-        elif not self.sup.last_guards.get("tracking_fresh", False):
-            tele.fault(now, "tracking is stale")
+        else:
+            if self._teleop_unplaced:  # the camera has placed the tool (held till now): start from there
+                tele.rebase(servo.estimated_tool(self._q_hold, p))
+                self._teleop_unplaced = False
+            if not self.sup.last_guards.get("tracking_fresh", False):
+                tele.fault(now, "tracking is stale")
         was_engaged = self._last_teleop_cmd is not None and self._last_teleop_cmd.engaged
         cmd = tele.tick(now, project=self._project, constrain=self._constrain)
         self._last_teleop_cmd = cmd
@@ -546,7 +556,6 @@ class MotionController:
         """Entering ``tele_surgical``: the mapping starts at the tool as estimated now; the servo's
         bias carries over from a task's when the arm has not moved since, else the next frame's."""
         cal = self.sup.calibration
-        was_moving = self.device.moving
         self.device.stop()  # the surgeon has the robot now: whatever it was doing, it holds
         self._teleop_since, self._last_teleop_cmd = since, None
         if cal is None:
@@ -559,12 +568,13 @@ class MotionController:
             if np.allclose(old.T_a, cal.T_a) and np.allclose(self._q_hold, q, atol=1e-9):
                 servo.bias, servo.initialised = old.bias.copy(), True
         m = self.measurement()
-        if not servo.initialised and not was_moving and m is not None and now - m[1] <= 0.2:
-            servo.observe_joints(m[1], q, p)  # the arm stood: these were its joints at that frame
+        if not servo.initialised and m is not None and self._joints_changed_at < m[1] and now - m[1] <= 0.2:
+            servo.observe_joints(m[1], q, p)  # the arm stood since before that frame: these were its joints
             servo.observe_tool(*m)
         servo.observe_joints(now, q, p)
         self._teleop_servo = servo
         self._q_hold = q.copy()
+        self._teleop_unplaced = not servo.initialised
         x0 = servo.estimated_tool(q, p) if servo.initialised else self.model.tool_in_camera(q, p, cal.T_a, cal.T_b)
         self._teleop = Teleop(x0, now, TeleopConfig(scale=self._teleop_scale))
 

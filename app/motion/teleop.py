@@ -163,6 +163,16 @@ class Teleop:
             self._engage()
         return True
 
+    def rebase(self, tool_mm: ArrayLike) -> None:
+        """Where the tool is, learnt while holding (the camera's first measurement after the
+        mapping began): the next engage starts there. Refused while engaged (it would jump)."""
+        if self._engaged:
+            raise Conflict("the teleoperation mapping cannot be rebased while engaged")
+        self._pos = np.asarray(tool_mm, dtype=float).copy()
+        self._filtered = self._pos.copy()
+        self._tool_at_engage = self._pos.copy()
+        self._vel = np.zeros(3)
+
     def fault(self, t: float, reason: str) -> None:
         """Stale tracking or a failed read: hold, latched until the operator re-engages."""
         self._latched = reason
