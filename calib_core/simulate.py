@@ -30,6 +30,7 @@ from .errors import InputError
 from .formats import TRUTH_FORMAT, NoiseModel, measurements_to_json
 from .robot import HybridRobot, pattern_grid
 from .se3 import Array
+from .serial import Joint, SerialArm
 from .workspace import ViewLimits, sample_poses, visible
 
 TABLE1_NOMINAL_XI_A = np.array([0.0, 0.0, 600.0, 0.0, 0.0, 0.0])
@@ -121,6 +122,76 @@ def simulate(robot: HybridRobot, raw_robot: dict, cfg: SimulationConfig) -> Simu
     if any(o is not None for o in occluders):
         truth["occluders"] = [None if o is None else o.tolist() for o in occluders]
     return SimulatedData(meas, truth, q_s, q_p, T, pts, occluders)
+
+
+# --------------------------------------------------------------- a real arm's kinematic errors
+ARM_ERROR_SEED = 12  # the simulator's true arm (app.hardware): one fixed draw
+JOINT_OFFSET_DEG = 0.5  # issue 12's magnitudes at scale 1
+LINK_MM = 1.0
+AXIS_TILT_DEG = 0.2  # ~1 mm over a ~250 mm link
+
+
+def _unit_perpendicular(axis: Array, rng: np.random.Generator) -> Array:
+    """A random unit vector (3,) perpendicular to the unit ``axis`` (3,)."""
+    v = rng.normal(size=3)
+    v -= (v @ axis) * axis
+    return v / np.linalg.norm(v)
+
+
+def perturbed_arm(
+    arm: SerialArm,
+    rng: np.random.Generator,
+    *,
+    joint_offset_deg: float = JOINT_OFFSET_DEG,
+    link_mm: float = LINK_MM,
+    axis_tilt_deg: float = AXIS_TILT_DEG,
+    scale: float = 1.0,
+) -> SerialArm:
+    """A *true* arm that differs from the nominal ``arm`` as a built one does (issue 12's simulator).
+
+    Each magnitude is exact, its sign or direction drawn from ``rng`` (every magnitude times
+    ``scale``; ``scale = 0`` gives the nominal arm back, with the same draws consumed):
+
+    - every axis tilted by ``axis_tilt_deg`` about a random direction perpendicular to it;
+    - every axis point (revolute) shifted by ``link_mm`` perpendicular to its axis, and the flange
+      (``home``, position) by ``link_mm`` in a random direction: the link lengths' errors;
+    - every joint's zero off by ``joint_offset_deg`` (random sign; mm for a prismatic joint, as
+      ``link_mm``): ``F_true(q) = Π exp(S'_i (q_i + δ_i)) M'``, written again as a plain POE arm
+      (screws ``Ad(E_{i−1}) S'_i`` with ``E_i = Π_{j≤i} exp(S'_j δ_j)``, home ``E_n M'``) so that it
+      reads the same encoder values ``q`` as the nominal one, within the same limits.
+
+    Frames: the serial base frame at the zero configuration; lengths mm, angles as named.
+    """
+    tilt, shift = np.deg2rad(axis_tilt_deg) * scale, link_mm * scale
+    geometry = []  # (axis, point) of the built arm, before the zero offsets
+    for j in arm.joints:
+        axis = np.asarray(j.axis, float)
+        axis = se3.exp_so3(tilt * _unit_perpendicular(axis, rng)) @ axis
+        point = np.asarray(j.point, float) + shift * _unit_perpendicular(axis, rng)
+        geometry.append((axis, point))
+    home = np.array(arm.home, float)
+    d = rng.normal(size=3)
+    home[:3, 3] += shift * d / np.linalg.norm(d)
+    signs = rng.choice([-1.0, 1.0], size=arm.dof)
+    E = np.eye(4)
+    joints = []
+    for j, (axis, point), sign in zip(arm.joints, geometry, signs, strict=True):
+        built = Joint(j.name, j.type, axis, point, j.limits)
+        offset = sign * scale * (link_mm if j.type == "prismatic" else np.deg2rad(joint_offset_deg))
+        # The screw of this joint seen after the earlier joints' offsets: axis and point moved by E.
+        joints.append(Joint(j.name, j.type, E[:3, :3] @ axis, E[:3, :3] @ point + E[:3, 3], j.limits))
+        E = E @ se3.exp_se3(built.screw * offset)
+    return SerialArm(arm.name, tuple(joints), E @ home)
+
+
+def true_robot(robot: HybridRobot, scale: float, *, seed: int = ARM_ERROR_SEED) -> HybridRobot:
+    """``robot`` with its serial arm replaced by :func:`perturbed_arm` at ``scale`` (drawn from
+    ``seed``): the simulator's true robot; ``scale = 0`` is ``robot`` itself."""
+    from dataclasses import replace
+
+    if scale == 0:
+        return robot
+    return replace(robot, serial=perturbed_arm(robot.serial, np.random.default_rng(seed), scale=scale))
 
 
 # --------------------------------------------------------------- a generic arm's flange poses
