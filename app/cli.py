@@ -25,6 +25,8 @@ def _settings(args: argparse.Namespace):
             overrides[key] = Path(v) if key in ("data_dir", "db") else v
     if getattr(args, "sim", False):
         overrides["sim"] = True
+    if getattr(args, "sim_arm_errors", None) is not None:
+        overrides["sim_arm_errors"] = args.sim_arm_errors
     if getattr(args, "board", None) is not None:  # serve --board charuco ...: the platform's board
         from calib_core.cli import charuco_from_options
 
@@ -211,6 +213,13 @@ def add_service_commands(sub) -> None:
     p.add_argument("--data-dir", help="folder for the database and captured images (default ./data)")
     p.add_argument("--database-url", help="SQLAlchemy URL instead of --db, e.g. postgresql+psycopg://…")
     p.add_argument("--sim", action="store_true", help="simulated robot, camera and handles")
+    p.add_argument(
+        "--sim-arm-errors",
+        type=float,
+        metavar="SCALE",
+        help="the simulated arm's kinematic errors and backlash, a scale on issue 12's magnitudes "
+        "(0: a perfect arm; default 0.1, see docs/motion.md)",
+    )
     p.add_argument("--create-tokens", action="store_true", help="print a new token for every role first")
     from calib_core.cli import add_charuco_options
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 import functools
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
@@ -73,23 +74,96 @@ class Handles(Protocol):
     def heartbeat(self) -> tuple[bool, float] | None: ...
 
 
-class SimulatedRobot:
-    """Joints that move toward a commanded target at bounded speed (rad/s, mm/s)."""
+SERIAL_BACKLASH_DEG = 0.1  # issue 12's play at scale 1: serial joints (deg)
+PARALLEL_BACKLASH_MM = 0.01  # and the triglide's sliders (mm)
+CAMERA_LATENCY_S = 0.03  # stepped time: a pose reaches the service this long after its capture
+HISTORY_STEPS = 64  # the outputs' last steps kept (1.3 s at the 50 Hz tick): well over the latency
 
-    def __init__(self, robot: HybridRobot, T_a: Array, T_b: Array, *, seed: int = 7):
-        self.model, self.T_a, self.T_b = robot, T_a, T_b
+
+class Backlash:
+    """A deadband of width ``play`` (per joint; rad or mm) between motor and output: the output
+    follows the motor only once the motor has taken up the play, so after a reversal the motor
+    moves ``play`` before the output moves at all, and then the output lags by ``play`` against
+    the other direction. Starts in the middle of the play (output = motor)."""
+
+    def __init__(self, play: Array, motor: Array):
+        self.play = np.asarray(play, float)
+        self.output = np.array(motor, float)
+
+    def update(self, motor: Array) -> Array:
+        """The output (a copy) for the new motor position (same shape as ``play``)."""
+        half = self.play / 2
+        self.output = np.clip(self.output, motor - half, motor + half)
+        return self.output.copy()
+
+
+class SimulatedRobot:
+    """Joints that move toward a commanded target at bounded speed (rad/s, mm/s).
+
+    ``arm_errors`` (a scale; 0: a perfect arm, 1: issue 12's magnitudes) makes the simulator a
+    built robot's: its true serial arm is :func:`calib_core.simulate.true_robot` (joint zeros
+    off 0.5°, axes tilted 0.2° and shifted 1 mm, a fixed draw) and every joint has backlash
+    (:data:`SERIAL_BACKLASH_DEG`, :data:`PARALLEL_BACKLASH_MM`), all times the scale. The
+    encoders (:meth:`joints`, what :meth:`at` and the controller see) read the *motor* side;
+    :meth:`outputs` (what moves the platform) and :meth:`true_platform_pose` (the true arm at the
+    outputs: what the camera renders, ``/sim/truth``) the output side. ``model`` stays the
+    nominal robot (limits, the controller's kinematics); ``true_model`` is the built one. The
+    outputs' last :data:`HISTORY_STEPS` steps are kept, stamped with ``clock``
+    (:meth:`outputs_at`: what a camera with latency shows)."""
+
+    def __init__(
+        self,
+        robot: HybridRobot,
+        T_a: Array,
+        T_b: Array,
+        *,
+        seed: int = 7,
+        arm_errors: float = 0.0,
+        clock: Callable[[], float] = time.monotonic,
+    ):
+        from calib_core.simulate import true_robot
+
+        self.model, self.T_a, self.T_b, self.clock = robot, T_a, T_b, clock
+        self.arm_errors = float(arm_errors)
+        self.true_model = true_robot(robot, self.arm_errors)
         view = TRACKABLE_VIEW.seen_by(default_stereo_camera())
-        q, p = sample_poses(robot, 1, view=view, T_a=T_a, T_b=T_b, rng=np.random.default_rng(seed))
+        q, p = sample_poses(self.true_model, 1, view=view, T_a=T_a, T_b=T_b, rng=np.random.default_rng(seed))
         self._q, self._p = q[0].copy(), p[0].copy()
         self.home = (self._q.copy(), self._p.copy())
+        serial_play = np.full(robot.serial.dof, np.deg2rad(SERIAL_BACKLASH_DEG) * self.arm_errors)
+        parallel_play = np.full(3, PARALLEL_BACKLASH_MM * self.arm_errors)
+        self._backlash = (Backlash(serial_play, self._q), Backlash(parallel_play, self._p))
+        self._out = (self._q.copy(), self._p.copy())
+        self._history: deque = deque([(clock(), *self._out)], maxlen=HISTORY_STEPS)
         self._target: tuple[Array, Array] | None = None
         self._lock = threading.Lock()
         self.joint_speed_rad_s = 1.2
         self.stroke_speed_mm_s = 50.0
 
     def joints(self) -> tuple[Array, Array]:
+        """The encoders: the motor positions ``(q_serial (n,) rad, q_parallel (3,) mm)``."""
         with self._lock:
             return self._q.copy(), self._p.copy()
+
+    def outputs(self) -> tuple[Array, Array]:
+        """Where the joints' outputs are (the motors less the backlash): what the platform follows."""
+        with self._lock:
+            return self._out[0].copy(), self._out[1].copy()
+
+    def outputs_at(self, t: float) -> tuple[Array, Array]:
+        """The outputs at time ``t`` of ``clock``: linear between steps, the oldest kept before them."""
+        with self._lock:
+            later = None  # the entry after the one looked at
+            for entry in reversed(self._history):  # newest first: the latency is a step or two back
+                if entry[0] <= t:
+                    if later is None:
+                        return entry[1].copy(), entry[2].copy()
+                    (t0, q0, p0), (t1, q1, p1) = entry, later
+                    f = (t - t0) / (t1 - t0) if t1 > t0 else 1.0
+                    return q0 + f * (q1 - q0), p0 + f * (p1 - p0)
+                later = entry
+            oldest = self._history[0]
+            return oldest[1].copy(), oldest[2].copy()
 
     def check_target(self, q_serial: Array, q_parallel: Array) -> None:
         """Raise :class:`InputError` for joint values off the limits or the stroke."""
@@ -103,7 +177,7 @@ class SimulatedRobot:
             self._target = (np.array(q_serial, float), np.array(q_parallel, float))
 
     def at(self, q_serial: Array, q_parallel: Array, *, tol: float = 1e-9) -> bool:
-        """Whether the joints are at ``(q_serial, q_parallel)`` (rad, mm; to ``tol``)."""
+        """Whether the joints (encoders) are at ``(q_serial, q_parallel)`` (rad, mm; to ``tol``)."""
         q, p = self.joints()
         return bool(np.all(np.abs(q - q_serial) <= tol) and np.all(np.abs(p - q_parallel) <= tol))
 
@@ -118,24 +192,28 @@ class SimulatedRobot:
 
     def step(self, dt: float) -> None:
         """Advance along the straight line in joint space (every joint arrives at the same time),
-        at the speed of the slowest joint's limit — the path the capture planner checked."""
+        at the speed of the slowest joint's limit — the path the capture planner checked; the
+        outputs follow through the backlash and are recorded at ``clock()``."""
         with self._lock:
-            if self._target is None:
-                return
-            tq, tp = self._target
-            dq, dp = tq - self._q, tp - self._p
-            remaining = max(
-                float(np.max(np.abs(dq))) / self.joint_speed_rad_s, float(np.max(np.abs(dp))) / self.stroke_speed_mm_s
-            )
-            if remaining <= dt:
-                self._q, self._p, self._target = tq.copy(), tp.copy(), None
-                return
-            f = dt / remaining
-            self._q, self._p = self._q + f * dq, self._p + f * dp
+            if self._target is not None:
+                tq, tp = self._target
+                dq, dp = tq - self._q, tp - self._p
+                remaining = max(
+                    float(np.max(np.abs(dq))) / self.joint_speed_rad_s,
+                    float(np.max(np.abs(dp))) / self.stroke_speed_mm_s,
+                )
+                if remaining <= dt:
+                    self._q, self._p, self._target = tq.copy(), tp.copy(), None
+                else:
+                    f = dt / remaining
+                    self._q, self._p = self._q + f * dq, self._p + f * dp
+                self._out = (self._backlash[0].update(self._q), self._backlash[1].update(self._p))
+            self._history.append((self.clock(), *self._out))  # standing still too: no blend across a start
 
     def true_platform_pose(self) -> Array:
-        q, p = self.joints()
-        return self.model.forward(q, p, self.T_a, self.T_b)
+        """``T_camera_platform`` (4, 4) of the true robot at the outputs (mm)."""
+        q, p = self.outputs()
+        return self.true_model.forward(q, p, self.T_a, self.T_b)
 
 
 class SimulatedImages:
@@ -191,15 +269,18 @@ class SimulatedCamera:
     ):
         self.robot, self.clock = robot, clock
         self.camera = camera or default_stereo_camera()
-        self._images = SimulatedImages(robot.model, robot.T_a, robot.T_b, self.camera, seed=seed, occluders=occluders)
+        model = getattr(robot, "true_model", robot.model)  # it sees the built arm, not the nominal one
+        self._images = SimulatedImages(model, robot.T_a, robot.T_b, self.camera, seed=seed, occluders=occluders)
         self._lock = threading.Lock()  # the renderer's generator is not thread-safe
         self.alive = True  # False: a dead camera (no frames)
 
-    def grab(self) -> StereoFrame | None:
+    def grab(self, *, age_s: float = 0.0) -> StereoFrame | None:
+        """The newest pair; with ``age_s``, the one captured ``age_s`` ago (stamped then): the
+        frame a camera with that latency delivers now. Rendered at the joints' outputs."""
         if not self.alive:
             return None
-        t = self.clock()
-        q, p = self.robot.joints()
+        t = self.clock() - age_s
+        q, p = self.robot.outputs_at(t)
         with self._lock:
             left, right = self._images.pair(q, p)
         return StereoFrame(left, right, t)
@@ -250,16 +331,18 @@ def make_hardware(
     T_b: Array,
     clock: Callable[[], float] = time.monotonic,
     occluders=(),
+    arm_errors: float = 0.0,
 ) -> Hardware:
     """The devices: the simulator with ``sim`` (``T_a``, ``T_b`` its truth); otherwise refuse (no
     physical driver in this build). ``occluders``: simulated hands over a ChArUco board (polygons,
-    board mm)."""
+    board mm); ``arm_errors``: the simulated arm's kinematic errors and backlash (a scale, see
+    :class:`SimulatedRobot`)."""
     if not sim:
         raise HardwareError(
             "no robot driver is configured: this build drives the simulated robot only (start with --sim)"
         )
     if robot.pattern_rows is None or robot.pattern_cols is None:
         raise InputError("the robot description needs pattern rows and cols for the simulated camera")
-    r = SimulatedRobot(robot, T_a, T_b)
+    r = SimulatedRobot(robot, T_a, T_b, arm_errors=arm_errors, clock=clock)
     camera = SimulatedCamera(r, clock=clock, occluders=occluders)
     return Hardware(r, camera, SimulatedHandles(clock=clock), simulated=True, patient_factory=simulated_patient)

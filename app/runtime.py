@@ -75,8 +75,9 @@ class Runtime:
         self.clock: Callable[[], float] = SteppedClock() if self.stepped else time.monotonic
         occluders = tuple(tuple(map(tuple, poly)) for poly in settings.sim_occluders)
         self.hardware: Hardware = make_hardware(
-            self.robot, sim=settings.sim, T_a=T_a_true, T_b=T_b_true, clock=self.clock, occluders=occluders
-        )
+            self.robot, sim=settings.sim, T_a=T_a_true, T_b=T_b_true, clock=self.clock, occluders=occluders,
+            arm_errors=settings.sim_arm_errors,
+        )  # fmt: skip
         self.stereo = self.hardware.camera.camera
         self.last_track: TrackedPose | None = None
         if self.stepped:
@@ -85,8 +86,9 @@ class Runtime:
             )
         else:
             spec = WorkerSpec(
-                self.robot_description, T_a_true.tolist(), T_b_true.tolist(), self.robot.serial.dof, TRACK_HZ, occluders
-            )
+                self.robot_description, T_a_true.tolist(), T_b_true.tolist(), self.robot.serial.dof, TRACK_HZ,
+                occluders, settings.sim_arm_errors,
+            )  # fmt: skip
             self._tracking = TrackingProcess(spec, self._observe_track)
         self.audit_verification = None
         self._status: tuple[float, int, dict] | None = None  # GET /mode snapshot: (time, version, status)

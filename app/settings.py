@@ -31,6 +31,11 @@ class Settings(BaseSettings):
     # Simulator only: "hands" over a ChArUco board, polygons [[x, y], ...] in board mm (platform
     # frame), drawn on the board in both images, so captures and tracking see a partly covered board.
     sim_occluders: list[list[Annotated[list[float], Field(min_length=2, max_length=2)]]] = []
+    # Simulator only: the simulated arm's kinematic errors and backlash, a scale on issue 12's
+    # magnitudes (joint zeros 0.5°, axes 0.2° and 1 mm, backlash 0.1° / 0.01 mm; 0: a perfect arm).
+    # The default is the largest that keeps a 30-pose calibration under calibration_max_error_mm
+    # and the camera–kinematics consistency under 2 mm with margin (docs/motion.md, "The simulator").
+    sim_arm_errors: float = Field(0.1, ge=0)
     tick_hz: float = Field(50.0, gt=0, le=1000)  # supervisor tick rate
     # "stepped" (--sim only; the in-process tests): the simulator's robot, camera, tracking and
     # supervisor advance together in fixed steps of their own clock, so no pose can go stale

@@ -47,6 +47,7 @@ class WorkerSpec:
     n_serial: int
     rate_hz: float
     occluders: tuple = ()  # simulated hands over a ChArUco board (polygons, board mm), as the service's camera
+    arm_errors: float = 0.0  # the simulated arm's errors and backlash (Settings.sim_arm_errors), as the service's robot
 
 
 SAFETY_NICE = -5  # the tracking process and the service's safety threads: ahead of request work
@@ -125,17 +126,22 @@ def _worker(spec: WorkerSpec, parent: int, joints, alive, poses, control) -> Non
 
     prioritise_this_thread()  # the worker's one thread
     cv2.setNumThreads(1)  # one core's worth of work: OpenCV's thread pool would only fight the service
-    from app.hardware import SimulatedImages
+    from app.hardware import PARALLEL_BACKLASH_MM, SERIAL_BACKLASH_DEG, Backlash, SimulatedImages
     from calib_core.formats import parse_robot
+    from calib_core.simulate import true_robot
     from calib_core.vision.camera import default_stereo_camera
     from calib_core.vision.charuco import tracker_for
     from calib_core.vision.tracking import StereoFrame
 
     robot = parse_robot(spec.robot_description)
     camera = default_stereo_camera()
+    # The built arm (the simulator's truth, as app.hardware.SimulatedRobot's): rendered at the joints'
+    # outputs, the published encoders less the backlash; the prediction below uses the nominal model.
     images = SimulatedImages(
-        robot, np.asarray(spec.T_a), np.asarray(spec.T_b), camera, seed=11, occluders=spec.occluders
-    )
+        true_robot(robot, spec.arm_errors), np.asarray(spec.T_a), np.asarray(spec.T_b), camera, seed=11,
+        occluders=spec.occluders,
+    )  # fmt: skip
+    backlash = None
     tracker = tracker_for(camera, robot)  # the chessboard's Tracker, or ChArUco's
     period = 1.0 / spec.rate_hz
     values = _read_joints(joints)  # published before the spawn
@@ -148,8 +154,12 @@ def _worker(spec: WorkerSpec, parent: int, joints, alive, poses, control) -> Non
             fresh = _read_joints(joints)
             values = values if fresh is None else fresh  # torn on every try (cannot last): the last joints
             q_s, q_p, calibration = _unpack(values, spec.n_serial)
+            if backlash is None:  # the play starts centred at the first joints seen
+                serial_play = np.full(spec.n_serial, np.deg2rad(SERIAL_BACKLASH_DEG) * spec.arm_errors)
+                parallel_play = np.full(3, PARALLEL_BACKLASH_MM * spec.arm_errors)
+                backlash = (Backlash(serial_play, q_s), Backlash(parallel_play, q_p))
             t = time.monotonic()
-            left, right = images.pair(q_s, q_p)
+            left, right = images.pair(backlash[0].update(q_s), backlash[1].update(q_p))
 
             def predicted(q_s=q_s, q_p=q_p, calibration=calibration):
                 # What the kinematics expect with the calibration in force: it resolves a board whose
