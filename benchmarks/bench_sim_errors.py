@@ -72,7 +72,9 @@ def run(scale: float, captures: int, check_poses: int) -> dict:
                 r = c.post(f"{API}/calibrations/{sid}/capture", headers=h)
                 assert r.status_code == 201, f"capture {i}: {r.text}"
             r = c.post(f"{API}/calibrations/{sid}/solve", headers=h)
-            assert r.status_code == 200, r.text
+            if r.status_code != 200:  # the solver refuses a fit that does not explain the data
+                return {"scale": scale, "calibration_mm": float("nan"), "activated": False,
+                        "refusal": f"solve {r.status_code}: {r.json().get('detail')}"}  # fmt: skip
             result = r.json()
             error = mean_position_error_mm(result)
             activated = c.post(f"{API}/calibrations/{sid}/activate", headers=h)
@@ -108,7 +110,8 @@ def main() -> None:
     ap.add_argument("--check-poses", type=int, default=5)
     a = ap.parse_args()
     print(
-        "| scale | calibration mean error (mm) | activated | consistency mean / max (mm) | open-loop tool mean / max (mm) |"
+        "| scale | calibration mean error (mm) | activated | "
+        "consistency mean / max (mm) | open-loop tool mean / max (mm) |"
     )
     print("|---|---|---|---|---|")
     for scale in a.scales:

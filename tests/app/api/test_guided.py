@@ -18,6 +18,8 @@ import pytest
 from calib_core.formats import default_robot
 from calib_core.simulate import SimulationConfig
 
+from .service_support import running_service
+
 CAPTURES = 12  # enough for a determined, converged solve near the truth (the benchmark runs 30)
 HELD_CAPTURE = 3  # the capture during which the camera goes dark for a moment
 TRUTH = SimulationConfig()
@@ -61,9 +63,18 @@ def _capture_with_a_tracking_loss(svc, sid: str) -> dict:
     return r.json()
 
 
+@pytest.fixture
+def perfect_arm_service(tmp_path):
+    """A new service whose simulated arm is the nominal one (``sim_arm_errors=0``): the solve is
+    compared with the simulator's ``T_a``, ``T_b``, which a built arm's errors would bend (the
+    identified ``T_a``, ``T_b`` then absorb part of them; docs/motion.md, "The simulator")."""
+    with running_service(tmp_path, sim_arm_errors=0.0) as svc:
+        yield svc
+
+
 @pytest.mark.slow
-def test_guided_calibration_and_operation(fresh_service, result_validator):
-    svc = fresh_service
+def test_guided_calibration_and_operation(perfect_arm_service, result_validator):
+    svc = perfect_arm_service
     r = svc.post("/calibrations", role="technician")
     assert r.status_code == 201
     sid = r.json()["id"]
