@@ -3,7 +3,8 @@
 The service talks to three devices, each behind a protocol here: the robot (:class:`Robot`:
 joint readings, motion commands, stop), the stereo camera (:class:`Camera`: frame pairs) and the
 surgeon's handles (:class:`Handles`: engaged + heartbeat). ``--sim`` uses the simulated hybrid
-robot (the seed's Table 1 truth for ``T_a``, ``T_b``), the simulated stereo rig rendering the
+robot (the seed's Table 1 truth for ``T_a``, ``T_b``; a built arm's kinematic errors and backlash,
+``Settings.sim_arm_errors``), the simulated stereo rig rendering the
 chessboard through :mod:`calib_core.vision.render` (so tracking and capture run the real front
 end on real pixels), and simulated handles driven by the API. Times are the runtime's ``clock``
 (``time.monotonic``, or the simulator's stepped time).
@@ -97,6 +98,13 @@ class Backlash:
         return self.output.copy()
 
 
+def joint_backlash(q_serial: Array, q_parallel: Array, arm_errors: float) -> tuple[Backlash, Backlash]:
+    """The serial joints' and the sliders' backlash at ``arm_errors`` times issue 12's play,
+    centred at the motor positions ``q_serial`` (n,) rad and ``q_parallel`` (3,) mm."""
+    serial = np.full(len(q_serial), np.deg2rad(SERIAL_BACKLASH_DEG) * arm_errors)
+    return Backlash(serial, q_serial), Backlash(np.full(3, PARALLEL_BACKLASH_MM * arm_errors), q_parallel)
+
+
 class SimulatedRobot:
     """Joints that move toward a commanded target at bounded speed (rad/s, mm/s).
 
@@ -130,9 +138,7 @@ class SimulatedRobot:
         q, p = sample_poses(self.true_model, 1, view=view, T_a=T_a, T_b=T_b, rng=np.random.default_rng(seed))
         self._q, self._p = q[0].copy(), p[0].copy()
         self.home = (self._q.copy(), self._p.copy())
-        serial_play = np.full(robot.serial.dof, np.deg2rad(SERIAL_BACKLASH_DEG) * self.arm_errors)
-        parallel_play = np.full(3, PARALLEL_BACKLASH_MM * self.arm_errors)
-        self._backlash = (Backlash(serial_play, self._q), Backlash(parallel_play, self._p))
+        self._backlash = joint_backlash(self._q, self._p, self.arm_errors)
         self._out = (self._q.copy(), self._p.copy())
         self._history: deque = deque([(clock(), *self._out)], maxlen=HISTORY_STEPS)
         self._target: tuple[Array, Array] | None = None

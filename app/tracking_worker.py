@@ -3,7 +3,8 @@
 Tracking is CPU-bound Python (OpenCV, numpy) at 25 Hz; in the service's process it would share
 the GIL with request handlers and solves, and a pose could go stale because a handler was busy.
 Here it runs alone. On the simulator the worker renders the board from the joint values the
-service publishes in shared memory (the true ``T_a``, ``T_b`` are the simulator's); capture times
+service publishes in shared memory (the true ``T_a``, ``T_b`` and arm are the simulator's, the
+arm's backlash applied to the encoders it receives); capture times
 are ``time.monotonic()``, which is one clock for every process on the machine (CLOCK_MONOTONIC).
 
 No lock, event or semaphore is shared between the two processes: a process killed while it held
@@ -126,7 +127,7 @@ def _worker(spec: WorkerSpec, parent: int, joints, alive, poses, control) -> Non
 
     prioritise_this_thread()  # the worker's one thread
     cv2.setNumThreads(1)  # one core's worth of work: OpenCV's thread pool would only fight the service
-    from app.hardware import PARALLEL_BACKLASH_MM, SERIAL_BACKLASH_DEG, Backlash, SimulatedImages
+    from app.hardware import SimulatedImages, joint_backlash
     from calib_core.formats import parse_robot
     from calib_core.simulate import true_robot
     from calib_core.vision.camera import default_stereo_camera
@@ -155,9 +156,7 @@ def _worker(spec: WorkerSpec, parent: int, joints, alive, poses, control) -> Non
             values = values if fresh is None else fresh  # torn on every try (cannot last): the last joints
             q_s, q_p, calibration = _unpack(values, spec.n_serial)
             if backlash is None:  # the play starts centred at the first joints seen
-                serial_play = np.full(spec.n_serial, np.deg2rad(SERIAL_BACKLASH_DEG) * spec.arm_errors)
-                parallel_play = np.full(3, PARALLEL_BACKLASH_MM * spec.arm_errors)
-                backlash = (Backlash(serial_play, q_s), Backlash(parallel_play, q_p))
+                backlash = joint_backlash(q_s, q_p, spec.arm_errors)
             t = time.monotonic()
             left, right = images.pair(backlash[0].update(q_s), backlash[1].update(q_p))
 
