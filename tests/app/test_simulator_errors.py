@@ -158,3 +158,18 @@ def test_the_tracking_process_renders_the_same_true_arm():
     pose = next(x for x in poses if x.valid)
     assert np.linalg.norm(pose.T_camera_platform[:3, 3] - true_T[:3, 3]) < 1.0
     assert se3.rotation_angle(pose.T_camera_platform[:3, :3].T @ true_T[:3, :3]) < 5e-3
+
+
+def test_the_knob_from_the_command_line_and_its_default():
+    import argparse
+
+    from app.cli import _settings, add_service_commands
+    from app.settings import Settings
+    from calib_core.errors import InputError
+
+    ap = argparse.ArgumentParser()
+    add_service_commands(ap.add_subparsers())
+    assert _settings(ap.parse_args(["serve", "--sim", "--sim-arm-errors", "0.5"])).sim_arm_errors == 0.5
+    assert _settings(ap.parse_args(["serve", "--sim"])).sim_arm_errors == Settings().sim_arm_errors == 0.1
+    with pytest.raises(InputError, match="sim_arm_errors"):
+        _settings(ap.parse_args(["serve", "--sim", "--sim-arm-errors", "-1"]))
