@@ -3,7 +3,8 @@
 Tracking is CPU-bound Python (OpenCV, numpy) at 25 Hz; in the service's process it would share
 the GIL with request handlers and solves, and a pose could go stale because a handler was busy.
 Here it runs alone. On the simulator the worker renders the board from the joint values the
-service publishes in shared memory (the true ``T_a``, ``T_b`` are the simulator's); capture times
+service publishes in shared memory (the true ``T_a``, ``T_b`` and arm are the simulator's, the
+arm's backlash applied to the encoders it receives); capture times
 are ``time.monotonic()``, which is one clock for every process on the machine (CLOCK_MONOTONIC).
 
 No lock, event or semaphore is shared between the two processes: a process killed while it held
@@ -47,6 +48,7 @@ class WorkerSpec:
     n_serial: int
     rate_hz: float
     occluders: tuple = ()  # simulated hands over a ChArUco board (polygons, board mm), as the service's camera
+    arm_errors: float = 0.0  # the simulated arm's errors and backlash (Settings.sim_arm_errors), as the service's robot
 
 
 SAFETY_NICE = -5  # the tracking process and the service's safety threads: ahead of request work
@@ -125,17 +127,22 @@ def _worker(spec: WorkerSpec, parent: int, joints, alive, poses, control) -> Non
 
     prioritise_this_thread()  # the worker's one thread
     cv2.setNumThreads(1)  # one core's worth of work: OpenCV's thread pool would only fight the service
-    from app.hardware import SimulatedImages
+    from app.hardware import SimulatedImages, joint_backlash
     from calib_core.formats import parse_robot
+    from calib_core.simulate import true_robot
     from calib_core.vision.camera import default_stereo_camera
     from calib_core.vision.charuco import tracker_for
     from calib_core.vision.tracking import StereoFrame
 
     robot = parse_robot(spec.robot_description)
     camera = default_stereo_camera()
+    # The built arm (the simulator's truth, as app.hardware.SimulatedRobot's): rendered at the joints'
+    # outputs, the published encoders less the backlash; the prediction below uses the nominal model.
     images = SimulatedImages(
-        robot, np.asarray(spec.T_a), np.asarray(spec.T_b), camera, seed=11, occluders=spec.occluders
-    )
+        true_robot(robot, spec.arm_errors), np.asarray(spec.T_a), np.asarray(spec.T_b), camera, seed=11,
+        occluders=spec.occluders,
+    )  # fmt: skip
+    backlash = None
     tracker = tracker_for(camera, robot)  # the chessboard's Tracker, or ChArUco's
     period = 1.0 / spec.rate_hz
     values = _read_joints(joints)  # published before the spawn
@@ -148,8 +155,10 @@ def _worker(spec: WorkerSpec, parent: int, joints, alive, poses, control) -> Non
             fresh = _read_joints(joints)
             values = values if fresh is None else fresh  # torn on every try (cannot last): the last joints
             q_s, q_p, calibration = _unpack(values, spec.n_serial)
+            if backlash is None:  # the play starts centred at the first joints seen
+                backlash = joint_backlash(q_s, q_p, spec.arm_errors)
             t = time.monotonic()
-            left, right = images.pair(q_s, q_p)
+            left, right = images.pair(backlash[0].update(q_s), backlash[1].update(q_p))
 
             def predicted(q_s=q_s, q_p=q_p, calibration=calibration):
                 # What the kinematics expect with the calibration in force: it resolves a board whose
