@@ -31,7 +31,7 @@ from datetime import UTC, datetime
 import numpy as np
 
 from app.events import EventHub
-from app.hardware import Hardware, make_hardware, simulator_truth
+from app.hardware import CAMERA_LATENCY_S, Hardware, make_hardware, simulator_truth
 from app.motion.controller import MotionController
 from app.services.audit import AuditStore
 from app.settings import Settings
@@ -94,9 +94,11 @@ class Runtime:
         self.audit_verification = None
         self._status: tuple[float, int, dict] | None = None  # GET /mode snapshot: (time, version, status)
         self._status_version = 0
-        # Until the latency is measured, the budget with the least latency; stepped time has none.
+        # Until the latency is measured, the budget with the least latency; stepped time has the
+        # simulated camera's latency exactly (its poses arrive that late), nothing to measure.
         self.pose_age_budget: PoseAgeBudget | None = None
-        initial = PoseAgeBudget(1.0 / TRACK_HZ, PoseAgeBudget.MIN_LATENCY_S, 1.0 / settings.tick_hz)
+        latency = max(PoseAgeBudget.MIN_LATENCY_S, CAMERA_LATENCY_S if self.stepped else 0.0)
+        initial = PoseAgeBudget(1.0 / TRACK_HZ, latency, 1.0 / settings.tick_hz)
         self.supervisor = Supervisor(
             SupervisorConfig(
                 max_pose_age_s=initial.limit_s,

@@ -401,13 +401,17 @@ class MotionController:
                     task.last_tool_mm = np.asarray(tool, float)
 
     def _reference_at(self, t: float) -> Array | None:
-        """The path point the reference was at, at time ``t`` (None outside ``following``)."""
-        ref = None
+        """The path point the reference was at, at time ``t``: linear between the ticks around it
+        (None outside ``following``, or before the kept history)."""
+        later = None
         for tr, point in reversed(self._reference):
             if tr <= t:
-                ref = point
-                break
-        return ref
+                if point is None or later is None or later[1] is None:
+                    return point
+                f = (t - tr) / (later[0] - tr) if later[0] > tr else 0.0
+                return point + f * (later[1] - point)
+            later = (tr, point)
+        return None
 
     def _task_step(self, task: Task, now: float, dt: float) -> None:
         if task.phase == "placing":

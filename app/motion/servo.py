@@ -70,9 +70,18 @@ class ToolServo:
             self._joints.popleft()
 
     def joints_at(self, t: float) -> tuple[Array, Array] | None:
-        """The last reading at or before ``t``, or None if none is kept."""
+        """The readings at ``t``, linear between the ticks around it (a frame's capture time
+        falls between ticks: the reading before it would be up to a tick old, 0.04 mm at 2 mm/s);
+        the newest after the last tick; None before the first kept."""
         i = bisect.bisect_right(self._times, t) - 1
-        return None if i < 0 else self._joints[i]
+        if i < 0:
+            return None
+        if i + 1 >= len(self._times):
+            return self._joints[i]
+        t0, t1 = self._times[i], self._times[i + 1]
+        f = (t - t0) / (t1 - t0) if t1 > t0 else 0.0
+        (q0, p0), (q1, p1) = self._joints[i], self._joints[i + 1]
+        return q0 + f * (q1 - q0), p0 + f * (p1 - p0)
 
     def model_tool(self, q_serial: Array, q_parallel: Array) -> Array:
         """The tool (3,) the model puts at these joints, camera frame, mm."""

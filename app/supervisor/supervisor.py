@@ -23,6 +23,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
@@ -36,6 +37,8 @@ from .regions import Clearance, Margins, Region, clearance
 from .table import REQUESTS, TABLE, Event, Mode
 
 log = logging.getLogger(__name__)
+
+JOINT_HISTORY = 100  # joint readings kept (2 s at the 50 Hz tick: latency ≪ that)
 
 HIGH_PRIORITY_ALARMS = frozenset({"estop", "consistency_fault", "calibration_invalidated", "guard_lost"})
 MOTION_MODES = frozenset({Mode.CALIBRATING, Mode.ACTIVE, Mode.TELE_SURGICAL})
@@ -199,6 +202,9 @@ class Supervisor:
         # Observations (each replaced whole, so a reader sees an old or a new value, never half).
         self._pose: tuple[np.ndarray, float] | None = None  # T_camera_platform, capture time
         self._joints: tuple[np.ndarray, np.ndarray] | None = None  # q_serial, q_parallel
+        # (time, q_serial, q_parallel) of the recent readings: a pose is judged against the joints
+        # of its capture time, not of now (a moving arm is a frame plus the latency further on).
+        self._joint_history: deque[tuple[float, np.ndarray, np.ndarray]] = deque(maxlen=JOINT_HISTORY)
         self._handles: tuple[bool, float] | None = None  # engaged, last heartbeat time
         self._calibration: CalibrationInForce | None = None
         self._camera_regions: list[Region] = list(regions or [])
@@ -239,8 +245,28 @@ class Supervisor:
             self.config = replace(self.config, max_pose_age_s=float(seconds))
             self._version += 1
 
-    def observe_joints(self, q_serial, q_parallel) -> None:
-        self._joints = (np.asarray(q_serial, dtype=float), np.asarray(q_parallel, dtype=float))
+    def observe_joints(self, q_serial, q_parallel, timestamp: float | None = None) -> None:
+        """The encoders' reading (at ``timestamp``, clock; default now)."""
+        q, p = np.asarray(q_serial, dtype=float), np.asarray(q_parallel, dtype=float)
+        self._joints = (q, p)
+        self._joint_history.append((self.clock() if timestamp is None else float(timestamp), q, p))
+
+    def _joints_at(self, t: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """The joints at ``t``: linear between the readings around it, the newest after the last,
+        the oldest kept before the first (a pose older than the history: judged as before)."""
+        history = list(self._joint_history)
+        if not history:
+            return self._joints
+        later = None
+        for entry in reversed(history):
+            if entry[0] <= t:
+                if later is None:
+                    return entry[1], entry[2]
+                (t0, q0, p0), (t1, q1, p1) = entry, later
+                f = (t - t0) / (t1 - t0) if t1 > t0 else 0.0
+                return q0 + f * (q1 - q0), p0 + f * (p1 - p0)
+            later = entry
+        return history[0][1], history[0][2]
 
     def observe_handles(self, engaged: bool, timestamp: float | None = None) -> None:
         """A heartbeat of the surgeon's handles (engaged or not)."""
@@ -383,11 +409,13 @@ class Supervisor:
         if self.robot is None or self._pose is None or self._joints is None or self._calibration is None:
             return None
         cal = self._calibration
+        T_pose, captured = self._pose
+        q, p = self._joints_at(captured)
         try:
-            predicted = self.robot.forward(self._joints[0], self._joints[1], cal.T_a, cal.T_b)
+            predicted = self.robot.forward(q, p, cal.T_a, cal.T_b)
         except Exception:  # joint readings the model cannot place (off limits): not consistent
             return float("inf")
-        return float(np.linalg.norm(predicted[:3, 3] - self._pose[0][:3, 3]))
+        return float(np.linalg.norm(predicted[:3, 3] - T_pose[:3, 3]))
 
     # ----------------------------------------------------------------------------- events
     @property

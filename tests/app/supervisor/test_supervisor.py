@@ -384,6 +384,25 @@ def test_consistency_uses_the_calibration_in_force():
     assert not rig.sup.request("active").accepted
 
 
+def test_a_moving_arm_is_judged_against_the_joints_of_the_frames_capture_time():
+    # The arm moves at 1 rad/s in its shoulder; the camera's pose comes 63 ms after its capture.
+    # Against the joints now it would be ~30 mm off; against those of its capture time, exact.
+    rig = Rig()
+    t0 = rig.clock.t
+    for k in range(10):
+        rig.clock.advance(0.02)
+        q = Q_SERIAL + np.array([0.0, 1.0, 0.0, 0.0, 0.0]) * (rig.clock.t - t0)
+        rig.sup.observe_joints(q, P_PARALLEL)
+    captured = rig.clock.t - 0.063  # between two readings: the joints there are interpolated
+    q_then = Q_SERIAL + np.array([0.0, 1.0, 0.0, 0.0, 0.0]) * (captured - t0)
+    rig.sup.observe_pose(rig.robot.forward(q_then, P_PARALLEL, rig.T_a, rig.T_b), captured)
+    g = rig.sup.guard_values(entering=True)
+    assert g["consistency_error_mm"] == pytest.approx(0.0, abs=1e-6)
+    # The same pose stamped now (a frame that is really that old) is the motion's distance off.
+    rig.sup.observe_pose(rig.robot.forward(q_then, P_PARALLEL, rig.T_a, rig.T_b), rig.clock.t)
+    assert rig.sup.guard_values(entering=True)["consistency_error_mm"] > 10.0
+
+
 def test_joint_readings_off_limits_are_inconsistent():
     rig = Rig()
     rig.sup.observe_joints(Q_SERIAL, [30.0, 30.0, 90.0])  # off the triglide's stroke
