@@ -45,6 +45,27 @@ class HardwareError(RuntimeError):
     """A device cannot be used (not configured, not reachable)."""
 
 
+@dataclass(frozen=True)
+class HandReading:
+    """One sample of a hand controller (a haptic arm, a tracked stylus, an OpenIGTLink transform
+    stream): its tip ``position_mm`` (3,) in axes aligned with the camera frame (the device's own
+    registration to the camera is the adapter's), the deadman and the clutch, a sequence number
+    that grows with every new sample, and its time on the runtime's clock (s)."""
+
+    seq: int
+    time: float
+    position_mm: Array
+    deadman: bool
+    clutch: bool = False
+
+
+class HandController(Protocol):
+    """A device that streams the surgeon's hand (absolute positions): ``read()`` the newest
+    sample, or None while it has none; a failed read raises (teleoperation then holds, latched)."""
+
+    def read(self) -> HandReading | None: ...
+
+
 class Robot(Protocol):
     """The hybrid robot's controller: joints in ``(q_serial (n,) rad or mm, q_parallel (3,) mm)``."""
 
@@ -321,6 +342,9 @@ class Hardware:
     handles: Handles
     simulated: bool
     patient_factory: Callable[[], object] | None = None  # the simulated patient (its truth), built on demand
+    # A hand controller driving teleoperation (absolute positions); None: POST /teleop and the
+    # WebSocket's delta messages drive it.
+    hand: HandController | None = None
 
     @property
     def patient(self):

@@ -121,6 +121,7 @@ class Runtime:
             measurement=self._tool_measurement,
             publish=self.hub.publish,
             margin_mm=self.supervisor.config.margins.exit_mm,
+            hand=self.hardware.hand,
         )
         self._stop = threading.Event()
         self._lifecycle = threading.Lock()  # start's last step against stop

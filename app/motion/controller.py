@@ -81,10 +81,12 @@ class MotionController:
         measurement: Callable[[], tuple[Array, float] | None],  # (tool mm camera, capture time) of the last valid frame
         publish: Callable[..., None],
         margin_mm: float,
+        hand=None,  # app.hardware.HandController: a device streaming the hand, polled every tick
     ):
         self.model, self.sup, self.device, self.clock = model, supervisor, device, clock
         self.measurement, self.publish = measurement, publish
         self.margin_mm = margin_mm
+        self.hand = hand
         self.tasks: dict[int, Task] = {}
         self._next_id = 1
         self._lock = threading.RLock()
@@ -524,10 +526,25 @@ class MotionController:
         pl.s = s_new if lam < 1.0 else float(pl.arc[-1])
 
     # ====================================================================== teleoperation
+    def _read_hand(self, now: float) -> None:
+        """A hand controller's newest sample into the mapping (absolute positions); a failed
+        read holds, latched until the operator re-engages."""
+        try:
+            r = self.hand.read()
+        except Exception as exc:  # a device's failure of any kind: hold, never guess
+            self._teleop.fault(now, f"the hand controller failed: {exc}")
+            return
+        if r is not None:
+            self._teleop.message(
+                r.time, seq=r.seq, deadman=r.deadman, clutch=r.clutch, hand_mm=np.asarray(r.position_mm, float)
+            )
+
     def _teleop_step(self, now: float, since: float, q: Array, p: Array) -> None:
         if self._teleop is None or self._teleop_since != since:
             self._start_teleop(now, since, q, p)
         tele, servo = self._teleop, self._teleop_servo
+        if self.hand is not None:
+            self._read_hand(now)
         if servo is None:
             tele.fault(now, "no calibration in force")
         elif not servo.initialised:
@@ -604,6 +621,8 @@ class MotionController:
             raise InputError("delta_mm must be 3 finite numbers of at most 50 mm each")
         with self._lock:
             mode, since = self.sup.mode, self.sup.since
+            if self.hand is not None:
+                raise Conflict("a hand controller drives the teleoperation: messages are not taken")
             if mode is not Mode.TELE_SURGICAL:
                 raise ModeRefused(f"teleoperation works only in tele_surgical (the mode is {mode.value})")
             now = self.clock()
