@@ -31,7 +31,7 @@ from datetime import UTC, datetime
 import numpy as np
 
 from app.events import EventHub
-from app.hardware import Hardware, make_hardware, simulator_truth
+from app.hardware import CAMERA_LATENCY_S, Hardware, make_hardware, simulator_truth
 from app.motion.controller import MotionController
 from app.services.audit import AuditStore
 from app.settings import Settings
@@ -76,8 +76,9 @@ class Runtime:
         self.clock: Callable[[], float] = SteppedClock() if self.stepped else time.monotonic
         occluders = tuple(tuple(map(tuple, poly)) for poly in settings.sim_occluders)
         self.hardware: Hardware = make_hardware(
-            self.robot, sim=settings.sim, T_a=T_a_true, T_b=T_b_true, clock=self.clock, occluders=occluders
-        )
+            self.robot, sim=settings.sim, T_a=T_a_true, T_b=T_b_true, clock=self.clock, occluders=occluders,
+            arm_errors=settings.sim_arm_errors,
+        )  # fmt: skip
         self.stereo = self.hardware.camera.camera
         self.last_track: TrackedPose | None = None
         if self.stepped:
@@ -86,15 +87,18 @@ class Runtime:
             )
         else:
             spec = WorkerSpec(
-                self.robot_description, T_a_true.tolist(), T_b_true.tolist(), self.robot.serial.dof, TRACK_HZ, occluders
-            )
+                self.robot_description, T_a_true.tolist(), T_b_true.tolist(), self.robot.serial.dof, TRACK_HZ,
+                occluders, settings.sim_arm_errors,
+            )  # fmt: skip
             self._tracking = TrackingProcess(spec, self._observe_track)
         self.audit_verification = None
         self._status: tuple[float, int, dict] | None = None  # GET /mode snapshot: (time, version, status)
         self._status_version = 0
-        # Until the latency is measured, the budget with the least latency; stepped time has none.
+        # Until the latency is measured, the budget with the least latency; stepped time has the
+        # simulated camera's latency exactly (its poses arrive that late), nothing to measure.
         self.pose_age_budget: PoseAgeBudget | None = None
-        initial = PoseAgeBudget(1.0 / TRACK_HZ, PoseAgeBudget.MIN_LATENCY_S, 1.0 / settings.tick_hz)
+        latency = max(PoseAgeBudget.MIN_LATENCY_S, CAMERA_LATENCY_S if self.stepped else 0.0)
+        initial = PoseAgeBudget(1.0 / TRACK_HZ, latency, 1.0 / settings.tick_hz)
         self.supervisor = Supervisor(
             SupervisorConfig(
                 max_pose_age_s=initial.limit_s,
@@ -117,6 +121,7 @@ class Runtime:
             measurement=self._tool_measurement,
             publish=self.hub.publish,
             margin_mm=self.supervisor.config.margins.exit_mm,
+            hand=self.hardware.hand,
         )
         self._stop = threading.Event()
         self._lifecycle = threading.Lock()  # start's last step against stop

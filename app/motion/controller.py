@@ -81,10 +81,12 @@ class MotionController:
         measurement: Callable[[], tuple[Array, float] | None],  # (tool mm camera, capture time) of the last valid frame
         publish: Callable[..., None],
         margin_mm: float,
+        hand=None,  # app.hardware.HandController: a device streaming the hand, polled every tick
     ):
         self.model, self.sup, self.device, self.clock = model, supervisor, device, clock
         self.measurement, self.publish = measurement, publish
         self.margin_mm = margin_mm
+        self.hand = hand
         self.tasks: dict[int, Task] = {}
         self._next_id = 1
         self._lock = threading.RLock()
@@ -106,6 +108,9 @@ class MotionController:
         self._teleop_scale = TeleopConfig().scale
         self._teleop_servo: ToolServo | None = None
         self._last_teleop_cmd = None
+        self._teleop_unplaced = False  # the mapping began before the camera placed the tool: rebase it then
+        self._joints_seen: tuple[Array, Array] | None = None
+        self._joints_changed_at = -np.inf  # the last tick the encoders moved
         self._last_event = -1e9
         supervisor.add_listener(self._on_change)
 
@@ -350,6 +355,9 @@ class MotionController:
             dt = 0.0 if self._last_tick is None else min(max(now - self._last_tick, 0.0), 0.05)
             self._last_tick = now
             q, p = self.device.joints()
+            seen = self._joints_seen
+            if seen is None or not (np.array_equal(seen[0], q) and np.array_equal(seen[1], p)):
+                self._joints_seen, self._joints_changed_at = (q, p), now
             for servo in (self._servo, self._teleop_servo):
                 if servo is not None:
                     servo.observe_joints(now, q, p)
@@ -395,13 +403,17 @@ class MotionController:
                     task.last_tool_mm = np.asarray(tool, float)
 
     def _reference_at(self, t: float) -> Array | None:
-        """The path point the reference was at, at time ``t`` (None outside ``following``)."""
-        ref = None
+        """The path point the reference was at, at time ``t``: linear between the ticks around it
+        (None outside ``following``, or before the kept history)."""
+        later = None
         for tr, point in reversed(self._reference):
             if tr <= t:
-                ref = point
-                break
-        return ref
+                if point is None or later is None or later[1] is None:
+                    return point
+                f = (t - tr) / (later[0] - tr) if later[0] > tr else 0.0
+                return point + f * (later[1] - point)
+            later = (tr, point)
+        return None
 
     def _task_step(self, task: Task, now: float, dt: float) -> None:
         if task.phase == "placing":
@@ -514,16 +526,35 @@ class MotionController:
         pl.s = s_new if lam < 1.0 else float(pl.arc[-1])
 
     # ====================================================================== teleoperation
+    def _read_hand(self, now: float) -> None:
+        """A hand controller's newest sample into the mapping (absolute positions); a failed
+        read holds, latched until the operator re-engages."""
+        try:
+            r = self.hand.read()
+        except Exception as exc:  # a device's failure of any kind: hold, never guess
+            self._teleop.fault(now, f"the hand controller failed: {exc}")
+            return
+        if r is not None:
+            self._teleop.message(
+                r.time, seq=r.seq, deadman=r.deadman, clutch=r.clutch, hand_mm=np.asarray(r.position_mm, float)
+            )
+
     def _teleop_step(self, now: float, since: float, q: Array, p: Array) -> None:
         if self._teleop is None or self._teleop_since != since:
             self._start_teleop(now, since, q, p)
         tele, servo = self._teleop, self._teleop_servo
+        if self.hand is not None:
+            self._read_hand(now)
         if servo is None:
             tele.fault(now, "no calibration in force")
         elif not servo.initialised:
             tele.fault(now, "waiting for the camera's first measurement of the tool")
-        elif not self.sup.last_guards.get("tracking_fresh", False):
-            tele.fault(now, "tracking is stale")
+        else:
+            if self._teleop_unplaced:  # the camera has placed the tool (held till now): start from there
+                tele.rebase(servo.estimated_tool(self._q_hold, p))
+                self._teleop_unplaced = False
+            if not self.sup.last_guards.get("tracking_fresh", False):
+                tele.fault(now, "tracking is stale")
         was_engaged = self._last_teleop_cmd is not None and self._last_teleop_cmd.engaged
         cmd = tele.tick(now, project=self._project, constrain=self._constrain)
         self._last_teleop_cmd = cmd
@@ -546,7 +577,6 @@ class MotionController:
         """Entering ``tele_surgical``: the mapping starts at the tool as estimated now; the servo's
         bias carries over from a task's when the arm has not moved since, else the next frame's."""
         cal = self.sup.calibration
-        was_moving = self.device.moving
         self.device.stop()  # the surgeon has the robot now: whatever it was doing, it holds
         self._teleop_since, self._last_teleop_cmd = since, None
         if cal is None:
@@ -559,12 +589,13 @@ class MotionController:
             if np.allclose(old.T_a, cal.T_a) and np.allclose(self._q_hold, q, atol=1e-9):
                 servo.bias, servo.initialised = old.bias.copy(), True
         m = self.measurement()
-        if not servo.initialised and not was_moving and m is not None and now - m[1] <= 0.2:
-            servo.observe_joints(m[1], q, p)  # the arm stood: these were its joints at that frame
+        if not servo.initialised and m is not None and self._joints_changed_at < m[1] and now - m[1] <= 0.2:
+            servo.observe_joints(m[1], q, p)  # the arm stood since before that frame: these were its joints
             servo.observe_tool(*m)
         servo.observe_joints(now, q, p)
         self._teleop_servo = servo
         self._q_hold = q.copy()
+        self._teleop_unplaced = not servo.initialised
         x0 = servo.estimated_tool(q, p) if servo.initialised else self.model.tool_in_camera(q, p, cal.T_a, cal.T_b)
         self._teleop = Teleop(x0, now, TeleopConfig(scale=self._teleop_scale))
 
@@ -590,6 +621,8 @@ class MotionController:
             raise InputError("delta_mm must be 3 finite numbers of at most 50 mm each")
         with self._lock:
             mode, since = self.sup.mode, self.sup.since
+            if self.hand is not None:
+                raise Conflict("a hand controller drives the teleoperation: messages are not taken")
             if mode is not Mode.TELE_SURGICAL:
                 raise ModeRefused(f"teleoperation works only in tele_surgical (the mode is {mode.value})")
             now = self.clock()
