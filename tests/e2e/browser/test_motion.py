@@ -31,7 +31,9 @@ PATH_STEP_MM = (0.0, 0.0, 6.0)  # the task's line from the tool (camera frame)
 SPEED_MM_S = 3.0
 
 
-STEPPED_ENV = {"HYBRIDCAL_CLOCK": "stepped", "HYBRIDCAL_STEPPED_SPEEDUP": "4"}
+#: Never faster than real time (speed-up 1): the teleop watchdog's 200 ms are then at least 200 real ms, and a
+#: page whose timer is late on a loaded machine is not held for what 50 real ms would be at 4x.
+STEPPED_ENV = {"HYBRIDCAL_CLOCK": "stepped", "HYBRIDCAL_STEPPED_SPEEDUP": "1"}
 
 
 def put_calibration_in_force(svc: LiveService) -> None:
