@@ -21,7 +21,7 @@ import common  # benchmarks/common.py (run as a script: its folder is on sys.pat
 
 sys.path[:0] = [str(common.ROOT), str(common.ROOT / "tests" / "e2e" / "process")]
 
-from tests.e2e.browser.browser_support import VIEWPORT, launch, screenshot_page, start_service  # noqa: E402
+from tests.e2e.browser.browser_support import UNROLL_MAIN_CSS, VIEWPORT, launch, start_service  # noqa: E402
 from tests.e2e.browser.test_motion import STEPPED_ENV, put_calibration_in_force  # noqa: E402
 
 TIMEOUT_MS = 120_000
@@ -73,11 +73,16 @@ def main() -> int:
             # Teleoperation: hold the pad and push +x (W) towards the region until the constraint acts.
             page.click("#takeover")
             expect(page.locator("#banner")).to_have_class("tele_surgical")
+            # The page unrolled first (both panels whole): the relayout stalls the page's timers, and the
+            # watchdog would hold the robot (as it should) just before the picture.
+            page.add_style_tag(content=UNROLL_MAIN_CSS)
             page.locator("#deadman").hover()
             page.mouse.down()
             page.keyboard.down("KeyW")
             deadline = time.monotonic() + CONSTRAINED_TIMEOUT_S
-            while "by nerve" not in (page.locator("#teleop-constraint").text_content() or ""):
+            while "by nerve" not in (page.locator("#teleop-constraint").text_content() or "") or (
+                page.locator("#teleop-hold").text_content() != "—"
+            ):
                 if time.monotonic() > deadline:
                     raise RuntimeError(f"no constraint shown: {page.locator('#teleop-constraint').text_content()}")
                 if page.locator("#teleop-hold").text_content() != "—":  # a late message held it: press again
@@ -85,7 +90,7 @@ def main() -> int:
                     page.wait_for_timeout(100)
                     page.mouse.down()
                 page.wait_for_timeout(100)
-            screenshot_page(page, args.out / "dashboard-motion.png")  # both panels whole: the page unrolled
+            page.screenshot(path=args.out / "dashboard-motion.png", full_page=True)
             page.keyboard.up("KeyW")
             page.mouse.up()
             print("teleop:", page.locator("#teleop-constraint").text_content())
