@@ -126,6 +126,12 @@ def test_path_files_are_read_or_refused_with_their_reason(stepped_service, page,
     assert not _real_errors(console_errors), console_errors
 
 
+#: A connected gamepad with its first button pressed, sticks at rest, as navigator.getGamepads() gives it.
+FAKE_GAMEPAD = """() => {
+  window.__pad = {id: 'test pad', connected: true, buttons: [{pressed: true}], axes: [0, 0, 0, 0]};
+  navigator.getGamepads = () => [window.__pad];
+}"""
+
 #: The page's message count (the #teleop-sent line) and its clock, ms.
 SENT_AND_NOW = "() => [parseInt(document.querySelector('#teleop-sent').textContent), performance.now()]"
 
@@ -256,6 +262,21 @@ def test_teleoperation_moves_while_the_deadman_is_held_and_holds_when_released(
     page.evaluate("() => window.dispatchEvent(new Event('blur'))")
     expect(page.locator("#teleop-engaged")).to_contain_text("not engaged · deadman released")
     page.mouse.up()
+    # A gamepad (the Gamepad API, here a pad the page is handed: there is no device on this machine):
+    # button 0 is the deadman, the left stick's x moves +x; its release holds.
+    page.evaluate(FAKE_GAMEPAD)
+    expect(page.locator("#teleop-gamepad")).to_contain_text("gamepad: test pad")
+    expect(page.locator("#teleop-engaged")).to_contain_text("ENGAGED")
+    gx0 = _numbers(page.locator("#teleop-commanded").text_content())[0]
+    page.evaluate("() => { window.__pad.axes[0] = 1.0; }")
+    page.wait_for_function(
+        "x0 => parseFloat(document.querySelector('#teleop-commanded').textContent) > x0 + 1.0",
+        arg=gx0,
+        polling=100,
+        timeout=30_000,
+    )
+    page.evaluate("() => { window.__pad.buttons[0].pressed = false; window.__pad.axes[0] = 0; }")
+    expect(page.locator("#teleop-engaged")).to_contain_text("not engaged · deadman released")
     x1 = held["commanded_mm"][0]
     print(f"teleop: commanded x {x0:.2f} -> {x1:.2f} mm; while held {rate:.0f} Hz ({n1 - n0} messages); {sent}")
     _standby(svc)
