@@ -229,6 +229,15 @@ class MotionController:
     def current_task(self) -> Task | None:
         return self._current
 
+    @property
+    def reference_now(self) -> Array | None:
+        """The path point (3,) the task's reference was last commanded to (camera frame, mm; a
+        copy), or None outside ``following``: read-only, for judging the true tool against it."""
+        with self._lock:
+            if not self._reference or self._reference[-1][1] is None:
+                return None
+            return self._reference[-1][1].copy()
+
     def start(self, task_id: int, *, actor: str) -> Task:
         """Start a planned task or resume a paused one: only in ``active``."""
         with self._lock:

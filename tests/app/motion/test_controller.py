@@ -1,0 +1,281 @@
+"""The motion controller with its real parts, stepped by hand (no service, no renderer).
+
+:class:`Bench` wires what the runtime wires (``app/runtime.py``): a :class:`SteppedClock`, the
+real :class:`Supervisor` with a calibration in force, the real :class:`SimulatedRobot` and the
+:class:`MotionController`, and steps them in the runtime's ``_step`` order: the clock, the
+robot's motion, the camera, the encoders and the handles into the supervisor, its tick, then the
+controller's tick.
+
+The camera is a model, not the renderer: every 1/30 s of stepped time it captures the TRUE tool
+tip (``robot.true_platform_pose()`` and ``model.tool_point``) plus seeded Gaussian noise (σ 0.05
+mm per axis, on the platform's translation, so the supervisor's pose and the controller's tool
+agree), and delivers it ~30 ms later (on the first tick at or after capture + 30 ms), stamped
+with its capture time, as the tracking does. What the renderer and the tracker add (their own
+error, dropped frames) is theirs to test; here the controller's logic is judged against the truth.
+
+The truth is judged against the controller's reference (``MotionController.reference_now``)
+tick by tick: after the robot's step, the tool is where the previous tick's command put it, so it
+is compared with the reference as that command left it (read before the controller's tick).
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from collections import deque
+
+import numpy as np
+import pytest
+
+from app.hardware import SimulatedRobot, simulator_truth
+from app.motion.controller import MotionController
+from app.stepped import SteppedClock
+from app.supervisor import CalibrationInForce, Mode, PoseAgeBudget, Supervisor, SupervisorConfig
+from calib_core.formats import default_robot
+
+DT = 0.02  # the runtime's tick (50 Hz)
+FRAME_S = 1.0 / 30.0  # the camera's period
+LATENCY_S = 0.03  # capture → delivery
+NOISE_MM = 0.05  # σ per axis of the camera's tool measurement
+MARGIN_MM = 10.0  # the supervisor's exit margin: the controller's d_safe (as the runtime passes it)
+
+# Property examples: few in the suite (each is a few hundred stepped ticks), many under ``make explore``.
+EXAMPLES = 40 if os.environ.get("HYBRIDCAL_HYPOTHESIS_PROFILE") == "explore" else 6
+
+
+@functools.cache
+def _model():
+    return default_robot()
+
+
+class Bench:
+    """The runtime's motion loop on stepped time, with a camera model (see the module docstring).
+
+    ``calibration``: the ``(T_a, T_b)`` put in force (default: the simulator's truth). Per tick
+    it keeps ``truth`` (the true tool after the robot's step, camera frame, mm), ``reference``
+    (the controller's reference as the previous command left it, or None) and ``joints``."""
+
+    def __init__(self, *, seed: int = 0, calibration: tuple[np.ndarray, np.ndarray] | None = None):
+        self.model = model = _model()
+        T_a, T_b = simulator_truth()
+        self.clock = SteppedClock(1000.0)
+        self.robot = SimulatedRobot(model, T_a, T_b)
+        budget = PoseAgeBudget(FRAME_S, LATENCY_S, DT)
+        self.sup = Supervisor(
+            SupervisorConfig(max_pose_age_s=budget.limit_s, tool_offset_mm=tuple(float(v) for v in model.tool_point)),
+            robot=model,
+            clock=self.clock,
+        )
+        self.sup.add_listener(lambda change: None if change.motion_permitted else self.robot.stop())  # the runtime's
+        self.events: list[tuple[str, dict]] = []
+        self.ctl = MotionController(
+            model=model,
+            supervisor=self.sup,
+            device=self.robot,
+            clock=self.clock,
+            measurement=lambda: self._measured,
+            publish=lambda kind, **body: self.events.append((kind, body)),
+            margin_mm=self.sup.config.margins.exit_mm,
+        )
+        cal_T_a, cal_T_b = calibration or (T_a, T_b)
+        self.sup.set_calibration(CalibrationInForce(cal_T_a, cal_T_b, self.clock(), 0.1, "cal"), actor="test")
+        self.rng = np.random.default_rng(seed)
+        self.handles_engaged = False
+        self._measured: tuple[np.ndarray, float] | None = None
+        self._in_flight: deque = deque()  # (delivery time, capture time, noisy platform pose)
+        self._next_frame = self.clock()
+        self.truth: list[np.ndarray] = []
+        self.reference: list[np.ndarray | None] = []
+        self.joints: list[np.ndarray] = []
+        self.times: list[float] = []
+        self.run(0.5)  # a few frames in: tracking fresh
+
+    # ------------------------------------------------------------------ the loop
+    def tool(self) -> np.ndarray:
+        """The true tool tip (3,) now, camera frame, mm."""
+        T = self.robot.true_platform_pose()
+        return T[:3, :3] @ self.model.tool_point + T[:3, 3]
+
+    def step(self) -> None:
+        now = self.clock.advance(DT)
+        self.robot.step(DT)
+        if now >= self._next_frame - 1e-9:  # a capture: the truth now, with the camera's noise
+            self._next_frame += FRAME_S
+            T = self.robot.true_platform_pose().copy()
+            T[:3, 3] += self.rng.normal(0.0, NOISE_MM, 3)
+            self._in_flight.append((now + LATENCY_S, now, T))
+        while self._in_flight and self._in_flight[0][0] <= now + 1e-9:
+            _, captured, T = self._in_flight.popleft()
+            self.sup.observe_pose(T, captured)
+            self._measured = (T[:3, :3] @ self.model.tool_point + T[:3, 3], captured)
+        q, p = self.robot.joints()
+        self.sup.observe_joints(q, p)
+        self.sup.observe_handles(self.handles_engaged, now)
+        self.truth.append(self.tool())
+        self.reference.append(self.ctl.reference_now)
+        self.joints.append(np.concatenate([q, p]))
+        self.times.append(now)
+        self.sup.tick()
+        self.ctl.tick()
+
+    def run(self, seconds: float, until=None) -> int:
+        """Step ``seconds`` of stepped time, or until ``until()`` is truthy; the ticks stepped."""
+        n = round(seconds / DT)
+        for k in range(n):
+            self.step()
+            if until is not None and until():
+                return k + 1
+        return n
+
+    # ------------------------------------------------------------------ modes
+    def to_active(self) -> None:
+        out = self.sup.request("active", actor="surgeon:test")
+        assert out.accepted, out.reason
+
+    def takeover(self) -> None:
+        """The runtime's ``take_over``: the handles engage, then the event."""
+        self.handles_engaged = True
+        self.sup.observe_handles(True)
+        assert self.sup.takeover(actor="surgeon:test").accepted
+
+    def teleop(self, seq: int, delta=(0.0, 0.0, 0.0), *, deadman: bool = True, clutch: bool = False) -> dict:
+        return self.ctl.teleop_message(seq=seq, delta_mm=list(delta), deadman=deadman, clutch=clutch)
+
+    def audit(self, event: str) -> list[dict]:
+        return [e for e in self.sup.audit.entries() if e["event"] == event]
+
+
+def _line_task(bench: Bench, offsets, speed: float = 5.0, **kw):
+    """A camera-frame task through ``tool + offset`` for each offset (mm)."""
+    tip = bench.tool()
+    points = [(tip + np.asarray(o, float)).tolist() for o in offsets]
+    return bench.ctl.create_task(frame="camera", points=points, speed_mm_s=speed, actor="surgeon:test", **kw)
+
+
+def _following_errors(bench: Bench, since: int) -> np.ndarray:
+    """|true tool − reference| (mm) over the ticks since ``since`` that had a reference."""
+    pairs = [(t, r) for t, r in zip(bench.truth[since:], bench.reference[since:], strict=True) if r is not None]
+    assert pairs, "the task never followed its path"
+    return np.array([np.linalg.norm(t - r) for t, r in pairs])
+
+
+PATH = [(0.0, 3.0, 0.0), (15.0, 3.0, 0.0), (15.0, 3.0, 10.0)]  # two legs near the tool: 25 mm
+
+
+# ============================================================================ tasks
+def test_a_task_runs_to_done_with_the_true_tool_on_its_path():
+    bench = Bench(seed=1)
+    bench.to_active()
+    task = _line_task(bench, PATH)
+    since = len(bench.truth)
+    bench.ctl.start(task.id, actor="surgeon:test")
+    bench.run(30.0, until=lambda: task.state != "running")
+    assert task.state == "done" and task.progress == 1.0, (task.state, task.reason)
+    errors = _following_errors(bench, since)
+    rms = float(np.sqrt(np.mean(errors**2)))
+    assert rms <= 0.3 and errors.max() <= 0.8, (rms, errors.max())
+    # The reference covered the whole path, and the tool ended on its last point.
+    refs = np.array([r for r in bench.reference[since:] if r is not None])
+    assert np.linalg.norm(refs[-1] - task.path_camera[-1]) < 1e-6
+    assert np.linalg.norm(bench.tool() - task.path_camera[-1]) < 0.3
+    # The controller's own record (the camera's view) agrees in size with the truth.
+    summary = task.record.summary()
+    assert summary["samples"] > 0 and summary["rms"] <= 0.3
+    assert [e["actor"] for e in bench.audit("task_started")] == ["surgeon:test"]
+    assert [e["actor"] for e in bench.audit("task_done")] == ["supervisor"]
+    bench.step()  # the done tick's (null) command executed: the robot stands
+    assert not bench.robot.moving
+
+
+def _offset_calibration() -> tuple[np.ndarray, np.ndarray]:
+    """The truth with T_b's translation off by 1.4 mm: the model misplaces the tool by that much."""
+    T_a, T_b = simulator_truth()
+    T_b = T_b.copy()
+    T_b[:3, 3] += [1.0, -0.8, 0.6]
+    return T_a, T_b
+
+
+@pytest.mark.parametrize("closed_loop", [True, False], ids=["closed", "open"])
+def test_the_closed_loop_takes_out_a_calibration_error_the_open_loop_keeps(closed_loop):
+    """With a calibration 1.4 mm off, closed loop on the camera the true tool still tracks within
+    0.3 mm RMS; open loop it is off by about the calibration's error (what the loop is for)."""
+    bench = Bench(seed=2, calibration=_offset_calibration())
+    bench.to_active()
+    task = _line_task(bench, PATH[:2], closed_loop=closed_loop)
+    since = len(bench.truth)
+    bench.ctl.start(task.id, actor="surgeon:test")
+    bench.run(30.0, until=lambda: task.state != "running")
+    assert task.state == "done", task.reason
+    rms = float(np.sqrt(np.mean(_following_errors(bench, since) ** 2)))
+    if closed_loop:
+        assert rms <= 0.3, rms
+    else:
+        assert rms >= 1.0, rms
+
+
+def _start_and_follow(bench: Bench, offsets=PATH, speed: float = 5.0):
+    """A task started and run until it follows its path (the robot moving along it)."""
+    bench.to_active()
+    task = _line_task(bench, offsets, speed=speed)
+    bench.ctl.start(task.id, actor="surgeon:test")
+    bench.run(20.0, until=lambda: task.phase == "following" and task.s_mm > 3.0)
+    assert task.state == "running" and task.phase == "following", (task.state, task.phase, task.reason)
+    return task
+
+
+def _stands(bench: Bench, seconds: float = 0.5) -> None:
+    """The robot does not move: no target, and the joints do not change over ``seconds``."""
+    assert not bench.robot.moving
+    k = len(bench.joints)
+    bench.run(seconds)
+    np.testing.assert_array_equal(np.ptp(np.array(bench.joints[k - 1 :]), axis=0), 0.0)
+
+
+def test_takeover_mid_task_pauses_it_within_one_tick_and_the_robot_stops():
+    bench = Bench(seed=3)
+    task = _start_and_follow(bench)
+    bench.takeover()
+    assert not bench.robot.moving  # stopped inside the supervisor's event
+    bench.step()
+    assert bench.sup.mode is Mode.TELE_SURGICAL
+    assert task.state == "paused" and "took over" in task.reason, task.reason
+    assert bench.ctl.current_task() is task and bench.ctl.reference_now is None
+    _stands(bench)
+    assert [e["actor"] for e in bench.audit("task_started")] == ["surgeon:test"]
+    paused = bench.audit("task_paused")
+    assert len(paused) == 1 and paused[0]["actor"] == "supervisor" and "took over" in paused[0]["reason"]
+    assert paused[0]["to"] == "tele_surgical"
+    # Resuming needs active: refused in tele-surgical.
+    with pytest.raises(Exception, match="only in active"):
+        bench.ctl.start(task.id, actor="surgeon:test")
+
+
+def test_estop_mid_task_aborts_it_and_the_robot_stops():
+    bench = Bench(seed=4)
+    task = _start_and_follow(bench)
+    assert bench.sup.estop(actor="operator:test", reason="test").accepted
+    assert not bench.robot.moving
+    bench.step()
+    assert bench.sup.mode is Mode.FAULT
+    assert task.state == "aborted" and "emergency stop" in task.reason, task.reason
+    assert bench.ctl.current_task() is None
+    _stands(bench)
+    aborted = bench.audit("task_aborted")
+    assert len(aborted) == 1 and aborted[0]["actor"] == "supervisor" and aborted[0]["to"] == "fault"
+    assert [e["event"] for e in bench.sup.audit.entries()].index("estop") < bench.sup.audit.entries().index(aborted[0])
+
+
+def test_a_user_pause_and_abort_are_audited_with_their_actor():
+    bench = Bench(seed=5)
+    task = _start_and_follow(bench)
+    bench.ctl.pause(task.id, actor="surgeon:other")
+    assert task.state == "paused" and not bench.robot.moving
+    _stands(bench, 0.3)
+    bench.ctl.start(task.id, actor="surgeon:test")  # resumes: placed again, then on from where it was
+    assert task.state == "running"
+    bench.run(2.0)
+    bench.ctl.abort(task.id, actor="surgeon:third")
+    assert task.state == "aborted" and not bench.robot.moving
+    assert [e["actor"] for e in bench.audit("task_paused")] == ["surgeon:other"]
+    assert [e["actor"] for e in bench.audit("task_resumed")] == ["surgeon:test"]
+    assert [e["actor"] for e in bench.audit("task_aborted")] == ["surgeon:third"]
