@@ -16,8 +16,9 @@ Owned by the runtime (``Runtime.motion``) and ticked after the supervisor, every
 Every commanded tool velocity, task or teleoperation, goes through the forbidden regions'
 :class:`~app.motion.constraints.VelocityFilter` (the dampers, the triglide's stroke, the speed
 limit) and every command through :meth:`Supervisor.command_motion` with the mode and its start,
-so no command follows a transition. A task stops at a region's margin (paused, the region named);
-the tool's power is gated off inside the margin. Starts, pauses, resumes, aborts and ends are
+so no command follows a transition. A task stops at a region's margin (paused, the region named)
+with :data:`TASK_CLEARANCE_MM` to spare, so that ``active`` (left when the camera's tool comes
+within the margin) holds while it rests there; the tool's power is gated off inside the margin. Starts, pauses, resumes, aborts and ends are
 audited in the supervisor's log.
 
 Locks: the controller's own, then (inside) the supervisor's; never the other way round (the
@@ -53,6 +54,10 @@ SETTLE_FRAMES = 8  # frames after a placement before the bias is trusted for the
 NO_FRAME_S = 1.0  # a closed loop without a new frame this long pauses the task
 DONE_HOLD_S = 0.2  # at the path's end, the tool holds this long (the last frames recorded)
 TELEOP_MIN_SPEED_MM_S = 4.0  # in tele_surgical the speed limit never drops below this: the tool can always retreat
+# A task keeps this much beyond the margin (planning and motion): ``active`` is left when the
+# camera's tool comes within the margin, so a task stopped *on* it trips that guard with the next
+# noisy frame (a guard_lost alarm, standby) instead of resting paused in ``active``.
+TASK_CLEARANCE_MM = 1.0
 
 
 @dataclass
@@ -99,7 +104,7 @@ class MotionController:
         self._last_frame_t: float | None = None
         self._done_since: float | None = None
         self._last_tick: float | None = None
-        self._filter_cache: tuple[int, VelocityFilter] | None = None
+        self._filter_cache: dict[bool, tuple[int, VelocityFilter]] = {}
         self._last_filtered: Filtered | None = None
         self._teleop: Teleop | None = None
         self._teleop_since: float | None = None
@@ -119,12 +124,19 @@ class MotionController:
                 self.device.stop()
 
     # ====================================================================== helpers
-    def _filter(self) -> VelocityFilter:
+    @property
+    def task_margin_mm(self) -> float:
+        """The clearance a task keeps from every region: the margin and :data:`TASK_CLEARANCE_MM`."""
+        return self.margin_mm + TASK_CLEARANCE_MM
+
+    def _filter(self, *, task: bool = False) -> VelocityFilter:
+        """The regions' velocity filter: d_safe the margin (teleoperation), or a task's margin."""
         regions = self.sup.regions
-        cached = self._filter_cache
+        cached = self._filter_cache.get(task)
         if cached is None or cached[0] != id(regions):
-            cached = (id(regions), VelocityFilter(regions, ConstraintConfig(d_safe_mm=self.margin_mm)))
-            self._filter_cache = cached
+            d_safe = self.task_margin_mm if task else self.margin_mm
+            cached = (id(regions), VelocityFilter(regions, ConstraintConfig(d_safe_mm=d_safe)))
+            self._filter_cache[task] = cached
         return cached[1]
 
     def _calibration(self):
@@ -193,7 +205,7 @@ class MotionController:
             T_b=cal.T_b,
             q_serial=q,
             regions=list(self.sup.regions),
-            margin_mm=self.margin_mm,
+            margin_mm=self.task_margin_mm,
         )
         with self._lock:
             task = Task(
@@ -457,7 +469,7 @@ class MotionController:
         v_d = (target - self._x_cmd) / dt
         R = servo.camera_rotation_of_parallel_base(q)
         stroke = stroke_rate(self.model.parallel, p_now, R, dt, margin_mm=servo.config.stroke_margin_mm)
-        f = self._filter().filter(self._x_cmd, v_d, dt, stroke=stroke, speed_limit_mm_s=speed)
+        f = self._filter(task=True).filter(self._x_cmd, v_d, dt, stroke=stroke, speed_limit_mm_s=speed)
         self._last_filtered = f
         task.power_enabled = f.power_enabled
         if f.active or f.status == "held":
@@ -510,7 +522,7 @@ class MotionController:
         x_new = self.model.tool_in_camera(q, p, cal.T_a, cal.T_b)
         m = self.measurement()
         here = x_old if m is None else m[0]
-        f = self._filter().filter(here, (x_new - x_old) / dt, dt, speed_limit_mm_s=max(speed, 1e-6) * 1.5)
+        f = self._filter(task=True).filter(here, (x_new - x_old) / dt, dt, speed_limit_mm_s=max(speed, 1e-6) * 1.5)
         self._last_filtered = f
         task.power_enabled = f.power_enabled
         if f.active or f.status == "held":

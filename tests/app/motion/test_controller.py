@@ -30,7 +30,7 @@ import pytest
 from app.hardware import SimulatedRobot, simulator_truth
 from app.motion.controller import MotionController
 from app.stepped import SteppedClock
-from app.supervisor import CalibrationInForce, Mode, PoseAgeBudget, Supervisor, SupervisorConfig
+from app.supervisor import CalibrationInForce, Mode, PoseAgeBudget, Sphere, Supervisor, SupervisorConfig
 from calib_core.formats import default_robot
 
 DT = 0.02  # the runtime's tick (50 Hz)
@@ -279,3 +279,27 @@ def test_a_user_pause_and_abort_are_audited_with_their_actor():
     assert [e["actor"] for e in bench.audit("task_paused")] == ["surgeon:other"]
     assert [e["actor"] for e in bench.audit("task_resumed")] == ["surgeon:test"]
     assert [e["actor"] for e in bench.audit("task_aborted")] == ["surgeon:third"]
+
+
+def test_a_region_added_ahead_of_a_task_stops_it_at_the_margin_and_active_holds():
+    """A sphere put 15 mm before the path's end while the task runs: the task pauses at its
+    margin naming it, the true tool never comes within the margin (less 0.5 mm of servo error),
+    and the robot rests there in ``active`` (the camera's noise does not trip the supervisor's
+    clearance guard: the task keeps its clearance beyond the margin)."""
+    bench = Bench(seed=6)
+    task = _start_and_follow(bench, offsets=[(0.0, 0.0, 0.0), (60.0, 0.0, 0.0)], speed=5.0)
+    a, b = task.path_camera[0], task.path_camera[-1]
+    nerve = Sphere(b - 15.0 * (b - a) / np.linalg.norm(b - a), 5.0, name="nerve")
+    assert nerve.distance(bench.tool()) > 30.0  # well ahead
+    bench.sup.set_regions([nerve])
+    since = len(bench.truth)
+    bench.run(30.0, until=lambda: task.state != "running")
+    assert task.state == "paused" and "nerve" in task.reason and "margin" in task.reason, task.reason
+    bench.run(2.0)  # resting at the margin, with the camera's noise on the tool
+    closest = min(nerve.distance(t) for t in bench.truth[since:])
+    assert closest >= MARGIN_MM - 0.5, closest
+    assert closest <= bench.ctl.task_margin_mm + 1.0, closest  # it did go up to the margin
+    assert bench.sup.mode is Mode.ACTIVE and not bench.sup.alarms, [a.name for a in bench.sup.alarms]
+    assert not bench.robot.moving
+    paused = bench.audit("task_paused")
+    assert len(paused) == 1 and paused[0]["actor"] == "supervisor" and "nerve" in paused[0]["reason"]
