@@ -18,8 +18,8 @@ Every commanded tool velocity, task or teleoperation, goes through the forbidden
 limit) and every command through :meth:`Supervisor.command_motion` with the mode and its start,
 so no command follows a transition. A task stops at a region's margin (paused, the region named)
 with :data:`TASK_CLEARANCE_MM` to spare, so that ``active`` (left when the camera's tool comes
-within the margin) holds while it rests there; the tool's power is gated off inside the margin. Starts, pauses, resumes, aborts and ends are
-audited in the supervisor's log.
+within the margin) holds while it rests there; the tool's power is gated off inside the margin.
+Starts, pauses, resumes, aborts and ends are audited in the supervisor's log.
 
 Locks: the controller's own, then (inside) the supervisor's; never the other way round (the
 supervisor's listener here only stops the robot and sets a flag).
