@@ -26,11 +26,14 @@ from collections import deque
 
 import numpy as np
 import pytest
+from hypothesis import example, given, settings
+from hypothesis import strategies as st
 
+from app.errors import Conflict, ModeRefused
 from app.hardware import SimulatedRobot, simulator_truth
-from app.motion.controller import MotionController
+from app.motion.controller import TELEOP_MIN_SPEED_MM_S, MotionController
 from app.stepped import SteppedClock
-from app.supervisor import CalibrationInForce, Mode, PoseAgeBudget, Sphere, Supervisor, SupervisorConfig
+from app.supervisor import Box, CalibrationInForce, Mode, PoseAgeBudget, Sphere, Supervisor, SupervisorConfig
 from calib_core.formats import default_robot
 
 DT = 0.02  # the runtime's tick (50 Hz)
@@ -246,7 +249,7 @@ def test_takeover_mid_task_pauses_it_within_one_tick_and_the_robot_stops():
     assert len(paused) == 1 and paused[0]["actor"] == "supervisor" and "took over" in paused[0]["reason"]
     assert paused[0]["to"] == "tele_surgical"
     # Resuming needs active: refused in tele-surgical.
-    with pytest.raises(Exception, match="only in active"):
+    with pytest.raises(ModeRefused, match="only in active"):
         bench.ctl.start(task.id, actor="surgeon:test")
 
 
@@ -303,3 +306,202 @@ def test_a_region_added_ahead_of_a_task_stops_it_at_the_margin_and_active_holds(
     assert not bench.robot.moving
     paused = bench.audit("task_paused")
     assert len(paused) == 1 and paused[0]["actor"] == "supervisor" and "nerve" in paused[0]["reason"]
+
+
+# ============================================================================ teleoperation
+def _teleop_bench(seed: int, regions=()) -> Bench:
+    """The surgeon has the robot (takeover from standby), the teleop mapping started."""
+    bench = Bench(seed=seed)
+    if regions:
+        bench.sup.set_regions(list(regions))
+    bench.takeover()
+    bench.run(0.2)
+    status = bench.ctl.teleop_status()
+    assert status["mode"] == "tele_surgical" and not status["engaged"], status
+    return bench
+
+
+class Hand:
+    """The surgeon's hand: one message per tick (the ≥ 50 Hz the contract asks for), seq counted."""
+
+    def __init__(self, bench: Bench):
+        self.bench, self.seq = bench, 0
+
+    def send(self, delta=(0.0, 0.0, 0.0), *, deadman: bool = True, clutch: bool = False) -> dict:
+        self.seq += 1
+        return self.bench.teleop(self.seq, delta, deadman=deadman, clutch=clutch)
+
+    def move(self, delta, ticks: int, **kw) -> None:
+        """``delta`` (mm of hand) per tick for ``ticks`` ticks."""
+        for _ in range(ticks):
+            self.send(delta, **kw)
+            self.bench.step()
+
+    def hold(self, seconds: float, **kw) -> None:
+        """Keep the link alive without moving the hand: the tool settles on its goal."""
+        self.move((0.0, 0.0, 0.0), round(seconds / DT), **kw)
+
+
+def test_teleop_moves_the_true_tool_by_scale_times_the_hand_and_deadman_release_holds_at_once():
+    bench = _teleop_bench(7)
+    hand = Hand(bench)
+    start = bench.tool()
+    assert hand.send((5.0, 0.0, 0.0))["engaged"]  # the engaging message's delta is not applied
+    hand.move((0.5, -0.25, 0.25), 20)  # 10, -5, 5 mm of hand
+    hand.hold(0.6)
+    moved = bench.tool() - start
+    np.testing.assert_allclose(moved, 0.2 * np.array([10.0, -5.0, 5.0]), atol=0.2)
+    # Moving again, then the deadman is let go: held at once, the robot stopped by that message.
+    hand.move((1.0, 0.0, 0.0), 5)
+    assert bench.robot.moving
+    status = hand.send((1.0, 0.0, 0.0), deadman=False)
+    assert not status["engaged"] and status["hold_reason"] == "deadman released"
+    assert not bench.robot.moving
+    k = len(bench.joints)
+    hand.move((1.0, 0.0, 0.0), 10, deadman=False)  # the hand moves on: nothing follows
+    np.testing.assert_array_equal(np.ptp(np.array(bench.joints[k - 1 :]), axis=0), 0.0)
+
+
+def test_the_watchdog_holds_and_stays_latched_until_the_deadman_is_pressed_again():
+    bench = _teleop_bench(8)
+    hand = Hand(bench)
+    hand.send()
+    hand.move((1.0, 0.0, 0.0), 10)
+    assert bench.ctl.teleop_status()["engaged"]
+    bench.run(0.2)  # no message for 200 ms
+    status = bench.ctl.teleop_status()
+    assert not status["engaged"] and "no teleop message for 200 ms" in status["hold_reason"], status
+    assert not bench.robot.moving
+    k = len(bench.joints)
+    hand.move((1.0, 0.0, 0.0), 15)  # messages resume, deadman still pressed: still held
+    status = bench.ctl.teleop_status()
+    assert not status["engaged"] and "release and press the deadman" in status["hold_reason"], status
+    np.testing.assert_array_equal(np.ptp(np.array(bench.joints[k - 1 :]), axis=0), 0.0)
+    # Deadman off, then on: a fresh engage, and the hand moves the tool again.
+    hand.send(deadman=False)
+    assert hand.send()["engaged"]
+    before = bench.tool()
+    hand.move((1.0, 0.0, 0.0), 10)
+    hand.hold(0.6)
+    assert np.linalg.norm(bench.tool() - before - [2.0, 0.0, 0.0]) < 0.2
+
+
+def test_clutch_reindexes_the_scale_changes_only_clutched_and_old_messages_are_ignored():
+    bench = _teleop_bench(9)
+    hand = Hand(bench)
+    hand.send()
+    with pytest.raises(Conflict):
+        bench.ctl.set_teleop_scale(0.5)  # engaged: a change would jump the tool
+    # Clutched: the hand moves, the tool does not; the scale may change.
+    start = bench.tool()
+    hand.move((2.0, 0.0, 0.0), 10, clutch=True)
+    hand.hold(0.3, clutch=True)
+    assert np.linalg.norm(bench.tool() - start) < 0.2
+    assert bench.ctl.set_teleop_scale(0.5)["scale"] == 0.5
+    hand.send()  # released: re-indexed where the hand is now, no jump
+    hand.move((0.0, 0.0, 1.0), 8)
+    hand.hold(0.6)
+    np.testing.assert_allclose(bench.tool() - start, [0.0, 0.0, 4.0], atol=0.2)
+    # A message out of sequence (older or repeated seq) neither moves the tool nor feeds the watchdog.
+    here, seq = bench.tool(), hand.seq
+    status = bench.teleop(seq - 3, (40.0, 40.0, 40.0))
+    assert status["seq"] == seq
+    status = bench.teleop(seq, (40.0, 40.0, 40.0))
+    assert status["seq"] == seq
+    bench.run(0.1)
+    hand.hold(0.4)
+    assert np.linalg.norm(bench.tool() - here) < 0.2
+    # Stale messages only: the watchdog is not fed by them.
+    for k in range(12):
+        bench.teleop(seq - k, (1.0, 0.0, 0.0))
+        bench.step()
+    assert "no teleop message" in bench.ctl.teleop_status()["hold_reason"]
+
+
+# ============================================================================ properties
+SERVO_TOL_MM = 0.3
+"""How far the true tool may be from the commanded one: the teleop servo's bias comes from the
+camera (σ = 0.05 mm per axis), its first frame taken whole (|noise| > 0.3 mm = 6σ has probability
+~1e-7 in 3D), later ones filtered (gain 0.2: ~0.02 mm per axis). With the simulator's truth in
+force the model adds nothing; the filter keeps the *commanded* tool outside the margin exactly
+(convex regions: the damper's discrete-time bound)."""
+
+
+def _rotation(rng: np.random.Generator) -> np.ndarray:
+    q = rng.normal(size=4)
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def _region_near(kind: str, tool: np.ndarray, direction: np.ndarray, clearance_mm: float, size_mm: float, seed: int):
+    """A sphere or an (oriented) box along ``direction`` from the tool, ``clearance_mm`` beyond the
+    margin from it (its centre placed by bisection on the exact signed distance)."""
+    u = direction / np.linalg.norm(direction)
+    rng = np.random.default_rng(seed)
+    half = size_mm * rng.uniform(0.5, 1.5, 3)
+    R = _rotation(rng)
+
+    def make(s: float):
+        c = tool + s * u
+        return Sphere(c, size_mm, name="sphere") if kind == "sphere" else Box(c, half, R, name="box")
+
+    want = MARGIN_MM + clearance_mm
+    lo, hi = 0.0, want + 10.0 * size_mm
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if make(mid).distance(tool) < want else (lo, mid)
+    region = make(hi)
+    assert abs(region.distance(tool) - want) < 1e-6
+    return region
+
+
+@settings(max_examples=EXAMPLES, deadline=None)
+@example("sphere", (1.0, 0.0, 0.0), 0.5, 5.0, 1.0, 1.0, 20.0, 0)  # head on, fast, at full scale: always run
+@given(
+    kind=st.sampled_from(["sphere", "box"]),
+    direction=st.tuples(*[st.floats(-1, 1)] * 3).filter(lambda v: np.linalg.norm(v) > 0.2),
+    clearance_mm=st.floats(0.5, 8.0),
+    size_mm=st.floats(2.0, 15.0),
+    scale=st.sampled_from([0.2, 0.5, 1.0]),
+    seeking=st.floats(0.0, 1.0),  # 0: a random walk, 1: straight at the region
+    hand_mm=st.floats(0.5, 20.0),  # hand motion per message
+    seed=st.integers(0, 2**16),
+)
+def test_teleop_streams_never_take_the_true_tool_into_a_margin_nor_past_the_speed_limit(
+    kind, direction, clearance_mm, size_mm, scale, seeking, hand_mm, seed
+):
+    bench = Bench(seed=seed)
+    region = _region_near(kind, bench.tool(), np.array(direction), clearance_mm, size_mm, seed)
+    bench.sup.set_regions([region])
+    bench.takeover()
+    bench.run(0.1)
+    hand = Hand(bench)
+    hand.send(clutch=True)
+    bench.ctl.set_teleop_scale(scale)
+    rng = np.random.default_rng(seed)
+    last = np.array(hand.send()["commanded_mm"])
+    limits, speeds, since = [], [], len(bench.truth)
+    for k in range(75):  # 1.5 s of messages, one a tick
+        to_region = region.nearest_point(last) - last
+        walk = rng.normal(size=3)
+        d = seeking * to_region / max(np.linalg.norm(to_region), 1e-9) + (1 - seeking) * walk / np.linalg.norm(walk)
+        d = hand_mm * d / max(np.linalg.norm(d), 1e-9)
+        hand.send(d, deadman=rng.random() > 0.03)  # now and then the deadman slips: a re-engage
+        bench.step()
+        limit = bench.sup.last_guards["speed_limit_mm_s"]  # the limit this tick's command was judged on
+        now = np.array(bench.ctl.teleop_status()["commanded_mm"])
+        speeds.append(np.linalg.norm(now - last) / DT)
+        limits.append(max(limit, TELEOP_MIN_SPEED_MM_S))
+        last = now
+    hand.hold(0.3)
+    closest = min(region.distance(t) for t in bench.truth[since:])
+    assert closest >= MARGIN_MM - SERVO_TOL_MM, (closest, region)
+    excess = np.array(speeds) - np.array(limits)
+    assert excess.max() <= 1e-6 * max(limits), (excess.max(), int(excess.argmax()))
+    assert bench.sup.mode is Mode.TELE_SURGICAL
