@@ -26,7 +26,7 @@ from collections import deque
 
 import numpy as np
 import pytest
-from hypothesis import example, given, settings
+from hypothesis import Phase, example, given, settings
 from hypothesis import strategies as st
 
 from app.errors import Conflict, ModeRefused
@@ -461,7 +461,9 @@ def _region_near(kind: str, tool: np.ndarray, direction: np.ndarray, clearance_m
     return region
 
 
-@settings(max_examples=EXAMPLES, deadline=None)
+# No shrinking: an example is ~0.25 s of stepping, and shrinking one failure took minutes; the
+# failing example is reported as drawn (derandomised: it reproduces).
+@settings(max_examples=EXAMPLES, deadline=None, phases=[Phase.explicit, Phase.generate])
 @example("sphere", (1.0, 0.0, 0.0), 0.5, 5.0, 1.0, 1.0, 20.0, 0)  # head on, fast, at full scale: always run
 @given(
     kind=st.sampled_from(["sphere", "box"]),
