@@ -416,10 +416,13 @@ class MotionController:
                     task.last_tool_mm = np.asarray(tool, float)
 
     def _reference_at(self, t: float) -> Array | None:
-        """The path point the reference was at, at time ``t`` (None outside ``following``)."""
+        """The path point the robot was executing at time ``t``: the reference commanded strictly
+        before ``t`` (None outside ``following``). A frame captured on a tick sees the robot after
+        the previous tick's command, not the one this tick is about to send: judged against that,
+        the record would add speed × tick (0.4 mm at 20 mm/s) to the error."""
         ref = None
         for tr, point in reversed(self._reference):
-            if tr <= t:
+            if tr < t:
                 ref = point
                 break
         return ref

@@ -507,3 +507,22 @@ def test_teleop_streams_never_take_the_true_tool_into_a_margin_nor_past_the_spee
     excess = np.array(speeds) - np.array(limits)
     assert excess.max() <= 1e-6 * max(limits), (excess.max(), int(excess.argmax()))
     assert bench.sup.mode is Mode.TELE_SURGICAL
+
+
+@pytest.mark.parametrize("speed", [2.0, 20.0])
+def test_the_tracking_record_is_the_cameras_view_of_the_true_error_at_any_speed(speed):
+    """The task's record (the camera's tool against the path point it should have been at when
+    the frame was captured) is the true error plus the camera's noise (3D: √3 σ), whatever the
+    speed: it judges each frame against the command the robot was executing then, not one a tick
+    ahead (which would add speed × tick: 0.4 mm at 20 mm/s)."""
+    bench = Bench(seed=10)
+    bench.to_active()
+    task = _line_task(bench, [(0.0, 3.0, 0.0), (40.0, 3.0, 0.0)], speed=speed)
+    since = len(bench.truth)
+    bench.ctl.start(task.id, actor="surgeon:test")
+    bench.run(40.0, until=lambda: task.state != "running")
+    assert task.state == "done", task.reason
+    truth_rms = float(np.sqrt(np.mean(_following_errors(bench, since) ** 2)))
+    expected = np.hypot(truth_rms, np.sqrt(3) * NOISE_MM)
+    summary = task.record.summary()
+    assert summary["samples"] >= 30 and summary["rms"] == pytest.approx(expected, abs=0.03), (summary, expected)
