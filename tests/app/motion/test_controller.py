@@ -517,7 +517,8 @@ def test_the_tracking_record_is_the_cameras_view_of_the_true_error_at_any_speed(
     ahead (which would add speed × tick: 0.4 mm at 20 mm/s)."""
     bench = Bench(seed=10)
     bench.to_active()
-    task = _line_task(bench, [(0.0, 3.0, 0.0), (40.0, 3.0, 0.0)], speed=speed)
+    length = max(10.0, 2.0 * speed)  # ≥ 2 s of following at 20 mm/s, 5 s at 2 mm/s
+    task = _line_task(bench, [(0.0, 3.0, 0.0), (length, 3.0, 0.0)], speed=speed)
     since = len(bench.truth)
     bench.ctl.start(task.id, actor="surgeon:test")
     bench.run(40.0, until=lambda: task.state != "running")
