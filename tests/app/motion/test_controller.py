@@ -33,7 +33,7 @@ from app.errors import Conflict, ModeRefused
 from app.hardware import SimulatedRobot, simulator_truth
 from app.motion.controller import TELEOP_MIN_SPEED_MM_S, MotionController
 from app.stepped import SteppedClock
-from app.supervisor import Box, CalibrationInForce, Mode, PoseAgeBudget, Sphere, Supervisor, SupervisorConfig
+from app.supervisor import Box, CalibrationInForce, Event, Mode, PoseAgeBudget, Sphere, Supervisor, SupervisorConfig
 from calib_core.formats import default_robot
 
 DT = 0.02  # the runtime's tick (50 Hz)
@@ -251,6 +251,34 @@ def test_takeover_mid_task_pauses_it_within_one_tick_and_the_robot_stops():
     # Resuming needs active: refused in tele-surgical.
     with pytest.raises(ModeRefused, match="only in active"):
         bench.ctl.start(task.id, actor="surgeon:test")
+
+
+def test_after_a_takeover_the_task_resumes_where_it_paused_and_ends_on_its_path():
+    """The surgeon takes over mid-task, moves the tool ~2 mm off the path, lets go; back in
+    active the task resumes (placed again, approaching the point it paused at) and finishes with
+    the true tool on its path."""
+    bench = Bench(seed=11)
+    task = _start_and_follow(bench)
+    s_paused = task.s_mm
+    bench.takeover()
+    bench.step()
+    hand = Hand(bench)
+    hand.send()
+    hand.move((1.0, 0.0, 0.0), 10)
+    hand.hold(0.5)
+    assert np.linalg.norm(bench.tool() - task.point_at(s_paused)) > 1.5  # off the path
+    assert bench.sup.handle(Event.HANDLES_RELEASED, actor="surgeon:test").mode is Mode.STANDBY
+    bench.handles_engaged = False
+    bench.run(0.2)
+    bench.to_active()
+    since = len(bench.truth)
+    bench.ctl.start(task.id, actor="surgeon:test")
+    bench.run(30.0, until=lambda: task.state != "running")
+    assert task.state == "done" and task.s_mm >= s_paused, task.reason
+    errors = _following_errors(bench, since)
+    assert np.sqrt(np.mean(errors**2)) <= 0.3 and errors.max() <= 0.8
+    assert np.linalg.norm(bench.tool() - task.path_camera[-1]) < 0.3
+    assert [e["actor"] for e in bench.audit("task_resumed")] == ["surgeon:test"]
 
 
 def test_estop_mid_task_aborts_it_and_the_robot_stops():
