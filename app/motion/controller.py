@@ -498,6 +498,11 @@ class MotionController:
         pl = self._placement
         limit = self._speed_limit()
         speed = PLACE_SPEED_MM_S if limit is None else min(PLACE_SPEED_MM_S, limit)
+        if self.device.moving and pl.s < pl.arc[-1]:
+            # The arm has not reached the last command (a joint at its speed limit where the tool
+            # moves little per radian): no further ahead. Commands running ahead let the lag grow,
+            # and the arm catching up at full joint speed moves the tool faster than ``speed``.
+            return
         if pl.s >= pl.arc[-1]:
             if self.device.moving or not self.device.at(pl.q1, pl.p1):
                 return

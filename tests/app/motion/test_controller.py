@@ -31,7 +31,7 @@ from hypothesis import strategies as st
 
 from app.errors import Conflict, ModeRefused
 from app.hardware import SimulatedRobot, simulator_truth
-from app.motion.controller import TELEOP_MIN_SPEED_MM_S, MotionController
+from app.motion.controller import PLACE_SPEED_MM_S, TELEOP_MIN_SPEED_MM_S, MotionController
 from app.stepped import SteppedClock
 from app.supervisor import Box, CalibrationInForce, Event, Mode, PoseAgeBudget, Sphere, Supervisor, SupervisorConfig
 from calib_core.formats import default_robot
@@ -89,6 +89,7 @@ class Bench:
         self._next_frame = self.clock()
         self.truth: list[np.ndarray] = []
         self.reference: list[np.ndarray | None] = []
+        self.phases: list[str | None] = []  # the running task's phase as the previous command left it
         self.joints: list[np.ndarray] = []
         self.times: list[float] = []
         self.run(0.5)  # a few frames in: tracking fresh
@@ -116,6 +117,8 @@ class Bench:
         self.sup.observe_handles(self.handles_engaged, now)
         self.truth.append(self.tool())
         self.reference.append(self.ctl.reference_now)
+        task = self.ctl.current_task()
+        self.phases.append(None if task is None else task.phase)
         self.joints.append(np.concatenate([q, p]))
         self.times.append(now)
         self.sup.tick()
@@ -214,6 +217,33 @@ def test_the_closed_loop_takes_out_a_calibration_error_the_open_loop_keeps(close
         assert rms <= 0.3, rms
     else:
         assert rms >= 1.0, rms
+
+
+def test_a_long_path_runs_in_segments_and_no_placement_outruns_the_arm():
+    """120 mm at 20 mm/s: two placements of the serial arm. The second swings the wrist where
+    the tool moves little per radian, so the arm's joint speed (1.2 rad/s) binds: the placement
+    waits for it rather than run ahead of it (an arm catching up at full joint speed took the tool
+    to 36 mm/s, and with the camera's latency the supervisor's consistency guard left active).
+    The true tool never exceeds the placement's and the task's 20 mm/s, and active holds."""
+    bench = Bench(seed=12)
+    bench.to_active()
+    task = _line_task(bench, [(0.0, 0.0, 0.0), (120.0, 0.0, 0.0)], speed=20.0)
+    assert len(task.plan.segments) == 2
+    since = len(bench.truth)
+    bench.ctl.start(task.id, actor="surgeon:test")
+    bench.run(60.0, until=lambda: task.state != "running")
+    assert task.state == "done" and task.segment == 1, task.reason
+    # The true tool's speed over each tick, by the phase of the command it executed: placing
+    # bounded by 20 mm/s (2 % for the joint path's curvature between its samples), the whole task
+    # by 20 mm/s and the closed loop's bias corrections (0.2 × the camera's noise per frame, ≤ 0.06
+    # mm in a tick: 3 mm/s).
+    speeds = np.linalg.norm(np.diff(np.array(bench.truth[since:]), axis=0), axis=1) / DT
+    placing = [v for v, ph in zip(speeds, bench.phases[since + 1 :], strict=True) if ph == "placing"]
+    assert placing and max(placing) <= PLACE_SPEED_MM_S * 1.02, max(placing)
+    assert speeds.max() <= 20.0 + 3.0, speeds.max()
+    assert not [e for e in bench.sup.audit.entries() if e["from"] != e["to"] and e["clock"] > bench.times[since]]
+    errors = _following_errors(bench, since)
+    assert np.sqrt(np.mean(errors**2)) <= 0.3 and errors.max() <= 0.8
 
 
 def _start_and_follow(bench: Bench, offsets=PATH, speed: float = 5.0):
