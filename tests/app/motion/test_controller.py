@@ -189,7 +189,7 @@ def test_a_task_runs_to_done_with_the_true_tool_on_its_path():
     assert summary["samples"] > 0 and summary["rms"] <= 0.3
     assert [e["actor"] for e in bench.audit("task_started")] == ["surgeon:test"]
     assert [e["actor"] for e in bench.audit("task_done")] == ["supervisor"]
-    bench.step()  # the done tick's (null) command executed: the robot stands
+    bench.step()  # the done tick's last command executed: the robot stands
     assert not bench.robot.moving
 
 
