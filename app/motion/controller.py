@@ -16,9 +16,10 @@ Owned by the runtime (``Runtime.motion``) and ticked after the supervisor, every
 Every commanded tool velocity, task or teleoperation, goes through the forbidden regions'
 :class:`~app.motion.constraints.VelocityFilter` (the dampers, the triglide's stroke, the speed
 limit) and every command through :meth:`Supervisor.command_motion` with the mode and its start,
-so no command follows a transition. A task stops at a region's margin (paused, the region named);
-the tool's power is gated off inside the margin. Starts, pauses, resumes, aborts and ends are
-audited in the supervisor's log.
+so no command follows a transition. A task stops at a region's margin (paused, the region named)
+with :data:`TASK_CLEARANCE_MM` to spare, so that ``active`` (left when the camera's tool comes
+within the margin) holds while it rests there; the tool's power is gated off inside the margin.
+Starts, pauses, resumes, aborts and ends are audited in the supervisor's log.
 
 Locks: the controller's own, then (inside) the supervisor's; never the other way round (the
 supervisor's listener here only stops the robot and sets a flag).
@@ -53,6 +54,10 @@ SETTLE_FRAMES = 8  # frames after a placement before the bias is trusted for the
 NO_FRAME_S = 1.0  # a closed loop without a new frame this long pauses the task
 DONE_HOLD_S = 0.2  # at the path's end, the tool holds this long (the last frames recorded)
 TELEOP_MIN_SPEED_MM_S = 4.0  # in tele_surgical the speed limit never drops below this: the tool can always retreat
+# A task keeps this much beyond the margin (planning and motion): ``active`` is left when the
+# camera's tool comes within the margin, so a task stopped *on* it trips that guard with the next
+# noisy frame (a guard_lost alarm, standby) instead of resting paused in ``active``.
+TASK_CLEARANCE_MM = 1.0
 
 
 @dataclass
@@ -101,7 +106,7 @@ class MotionController:
         self._last_frame_t: float | None = None
         self._done_since: float | None = None
         self._last_tick: float | None = None
-        self._filter_cache: tuple[int, VelocityFilter] | None = None
+        self._filter_cache: dict[bool, tuple[int, VelocityFilter]] = {}
         self._last_filtered: Filtered | None = None
         self._teleop: Teleop | None = None
         self._teleop_since: float | None = None
@@ -124,12 +129,19 @@ class MotionController:
                 self.device.stop()
 
     # ====================================================================== helpers
-    def _filter(self) -> VelocityFilter:
+    @property
+    def task_margin_mm(self) -> float:
+        """The clearance a task keeps from every region: the margin and :data:`TASK_CLEARANCE_MM`."""
+        return self.margin_mm + TASK_CLEARANCE_MM
+
+    def _filter(self, *, task: bool = False) -> VelocityFilter:
+        """The regions' velocity filter: d_safe the margin (teleoperation), or a task's margin."""
         regions = self.sup.regions
-        cached = self._filter_cache
+        cached = self._filter_cache.get(task)
         if cached is None or cached[0] != id(regions):
-            cached = (id(regions), VelocityFilter(regions, ConstraintConfig(d_safe_mm=self.margin_mm)))
-            self._filter_cache = cached
+            d_safe = self.task_margin_mm if task else self.margin_mm
+            cached = (id(regions), VelocityFilter(regions, ConstraintConfig(d_safe_mm=d_safe)))
+            self._filter_cache[task] = cached
         return cached[1]
 
     def _calibration(self):
@@ -198,7 +210,7 @@ class MotionController:
             T_b=cal.T_b,
             q_serial=q,
             regions=list(self.sup.regions),
-            margin_mm=self.margin_mm,
+            margin_mm=self.task_margin_mm,
         )
         with self._lock:
             task = Task(
@@ -233,6 +245,15 @@ class MotionController:
 
     def current_task(self) -> Task | None:
         return self._current
+
+    @property
+    def reference_now(self) -> Array | None:
+        """The path point (3,) the task's reference was last commanded to (camera frame, mm; a
+        copy), or None outside ``following``: read-only, for judging the true tool against it."""
+        with self._lock:
+            if not self._reference or self._reference[-1][1] is None:
+                return None
+            return self._reference[-1][1].copy()
 
     def start(self, task_id: int, *, actor: str) -> Task:
         """Start a planned task or resume a paused one: only in ``active``."""
@@ -403,17 +424,23 @@ class MotionController:
                     task.last_tool_mm = np.asarray(tool, float)
 
     def _reference_at(self, t: float) -> Array | None:
-        """The path point the reference was at, at time ``t``: linear between the ticks around it
-        (None outside ``following``, or before the kept history)."""
-        later = None
-        for tr, point in reversed(self._reference):
-            if tr <= t:
-                if point is None or later is None or later[1] is None:
-                    return point
-                f = (t - tr) / (later[0] - tr) if later[0] > tr else 0.0
-                return point + f * (later[1] - point)
-            later = (tr, point)
-        return None
+        """The path point the robot was carrying out at time ``t`` (None outside ``following``).
+
+        A command issued on a tick is carried out by the robot's next step: at tick ``k+1`` the
+        robot is where tick ``k`` sent it. A frame captured at ``t`` between ticks ``k`` and
+        ``k+1`` therefore sees the robot between the references of ticks ``k−1`` and ``k``, in
+        proportion. Judged against the reference of its own tick instead, the record would add
+        speed × tick (0.4 mm at 20 mm/s) to the error."""
+        entries = list(self._reference)
+        j = next((i for i in range(len(entries) - 1, -1, -1) if entries[i][0] <= t), None)
+        if j is None or j == 0:
+            return None
+        (t_prev, before), (t_k, after) = entries[j - 1], entries[j]
+        if before is None or after is None:
+            return None
+        t_next = entries[j + 1][0] if j + 1 < len(entries) else t_k + (t_k - t_prev)
+        f = (t - t_k) / (t_next - t_k) if t_next > t_k else 0.0
+        return before + min(max(f, 0.0), 1.0) * (after - before)
 
     def _task_step(self, task: Task, now: float, dt: float) -> None:
         if task.phase == "placing":
@@ -460,7 +487,7 @@ class MotionController:
         v_d = (target - self._x_cmd) / dt
         R = servo.camera_rotation_of_parallel_base(q)
         stroke = stroke_rate(self.model.parallel, p_now, R, dt, margin_mm=servo.config.stroke_margin_mm)
-        f = self._filter().filter(self._x_cmd, v_d, dt, stroke=stroke, speed_limit_mm_s=speed)
+        f = self._filter(task=True).filter(self._x_cmd, v_d, dt, stroke=stroke, speed_limit_mm_s=speed)
         self._last_filtered = f
         task.power_enabled = f.power_enabled
         if f.active or f.status == "held":
@@ -486,6 +513,11 @@ class MotionController:
         pl = self._placement
         limit = self._speed_limit()
         speed = PLACE_SPEED_MM_S if limit is None else min(PLACE_SPEED_MM_S, limit)
+        if self.device.moving and pl.s < pl.arc[-1]:
+            # The arm has not reached the last command (a joint at its speed limit where the tool
+            # moves little per radian): no further ahead. Commands running ahead let the lag grow,
+            # and the arm catching up at full joint speed moves the tool faster than ``speed``.
+            return
         if pl.s >= pl.arc[-1]:
             if self.device.moving or not self.device.at(pl.q1, pl.p1):
                 return
@@ -513,7 +545,7 @@ class MotionController:
         x_new = self.model.tool_in_camera(q, p, cal.T_a, cal.T_b)
         m = self.measurement()
         here = x_old if m is None else m[0]
-        f = self._filter().filter(here, (x_new - x_old) / dt, dt, speed_limit_mm_s=max(speed, 1e-6) * 1.5)
+        f = self._filter(task=True).filter(here, (x_new - x_old) / dt, dt, speed_limit_mm_s=max(speed, 1e-6) * 1.5)
         self._last_filtered = f
         task.power_enabled = f.power_enabled
         if f.active or f.status == "held":
