@@ -95,9 +95,11 @@ def browser() -> Iterator:
 @pytest.fixture(scope="package")
 def live_service(browser, tmp_path_factory) -> Iterator[LiveService]:
     """The real service (``--sim``) with a token per role. Requests ``browser`` so that a machine
-    without chromium skips before a server is started."""
+    without chromium skips before a server is started. A perfect simulated arm: the guided
+    calibration's walk compares the identified ``T_a`` with the simulator's truth, which a built
+    arm's errors bend (as ``tests/app/api/test_guided.py``)."""
     data_dir = tmp_path_factory.mktemp("browser-service")
-    svc = start_service(data_dir, log=data_dir / "server.log")
+    svc = start_service(data_dir, log=data_dir / "server.log", env={"HYBRIDCAL_SIM_ARM_ERRORS": "0"})
     try:
         yield svc
     finally:
