@@ -112,7 +112,7 @@ def tracking(scale: float | None, quick: bool) -> dict:
         calibrate(svc)
         r = svc.post("/mode", role="surgeon", json={"target": "active"})
         if r.status_code != 200:
-            out["refused"] = f"active refused ({r.status_code}): {r.json().get('detail')}"
+            out["refused"] = f"POST /mode active: {r.status_code}, {r.json().get('detail')}"
             return out
         motion = rt.motion
         tool0 = np.asarray(truth(rt)["tool_tip_camera_mm"])
@@ -186,16 +186,26 @@ def tracking(scale: float | None, quick: bool) -> dict:
 
 
 # ================================================================ 2. teleop message → command
-def latencies(sent: dict[int, float], commands: list[tuple[float, int]], holds: list[str]) -> dict:
-    """Per message seq: the first command carrying that seq minus its send time (ms); ``holds``:
-    the reasons of the holds the hand found (and re-engaged from)."""
+def latencies(
+    sent: dict[int, float], commands: list[tuple[float, int]], entries: list[tuple[float, int]], holds: list[str]
+) -> dict:
+    """Per message seq: the first command carrying that seq minus its send time (ms), split at the
+    controller's ``teleop_message`` entry (``entries``: (time, seq)) into the way there (client,
+    transport, server, route, auth, validation) and the controller's part (its lock, the mapping's
+    step, the filter, the command); ``holds``: the reasons of the holds the hand found (and re-engaged from)."""
     first: dict[int, float] = {}
     for t, seq in commands:
         if seq in sent and seq not in first:
             first[seq] = t
+    entered = {seq: t for t, seq in entries if seq in sent}
     lat = [1e3 * (first[s] - sent[s]) for s in sent if s in first]
+    both = [s for s in sent if s in first and s in entered]
+    way = [1e3 * (entered[s] - sent[s]) for s in both]
+    ctrl = [1e3 * (first[s] - entered[s]) for s in both]
     return {
         **common.summary(lat, ("n", "p50", "p99", "max"), unit="ms"),
+        "to_controller": common.summary(way, ("n", "p50", "p99"), unit="ms"),
+        "in_controller": common.summary(ctrl, ("n", "p50", "p99"), unit="ms"),
         "messages": len(sent),
         "no_command": len(sent) - len(lat),
         "holds": holds,
@@ -259,10 +269,18 @@ def latency_in_process(n: int) -> dict:
             commands.append((time.monotonic(), -1 if tele is None or tele.seq is None else tele.seq))
 
         robot.command = timed_command
+        entries: list[tuple[float, int]] = []
+        message = rt.motion.teleop_message
+
+        def timed_message(*, seq, **kwargs) -> dict:  # the benchmark's instrument, not the product's
+            entries.append((time.monotonic(), int(seq)))
+            return message(seq=seq, **kwargs)
+
+        rt.motion.teleop_message = timed_message
         hand = Hand(lambda body: svc.post("/teleop", role="surgeon", json=body), rt.motion.teleop_status)
         hand.engage()
         assert svc.get("/teleop").json()["engaged"], svc.get("/teleop").json()
-        out["rest"] = latencies(hand.stream(n), commands, hand.holds)
+        out["rest"] = latencies(hand.stream(n), commands, entries, hand.holds)
         hand.holds = []
         with svc.client.websocket_connect(f"{API}/events?token={svc.tokens['surgeon']}") as ws:
             ws.receive_json()  # hello
@@ -270,8 +288,9 @@ def latency_in_process(n: int) -> dict:
             hand.engage()
             sent = hand.stream(n)
             time.sleep(0.2)  # the last messages' commands
-        out["ws"] = latencies(sent, commands, hand.holds)
+        out["ws"] = latencies(sent, commands, entries, hand.holds)
         robot.command = command
+        del rt.motion.teleop_message
         svc.post("/mode/release", role="surgeon")
     return out
 
@@ -370,8 +389,13 @@ def latency_process(n: int) -> dict:
                 os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait(10)
             server_log.close()
-        commands = [(float(t), int(s)) for t, s in (line.split() for line in log.read_text().splitlines() if line)]
-    return {"rest": latencies(sent_rest, commands, holds_rest), "ws": latencies(sent_ws, commands, hand.holds)}
+        lines = [line.split() for line in log.read_text().splitlines() if line]
+    commands = [(float(t), int(s)) for kind, t, s in lines if kind == "c"]
+    entries = [(float(t), int(s)) for kind, t, s in lines if kind == "m"]
+    return {
+        "rest": latencies(sent_rest, commands, entries, holds_rest),
+        "ws": latencies(sent_ws, commands, entries, hand.holds),
+    }
 
 
 # ================================================================== 3. CPU per controller tick
@@ -536,6 +560,38 @@ def tick_section(n_ticks: int, rng: np.random.Generator) -> list[dict]:
 
 
 # =================================================================================== report
+def track_note(track: list[dict]) -> str:
+    """Table 1's interpretation, from its numbers."""
+    closed = [r["truth_rms_mm"] for b in track for r in b["runs"] if r.get("closed_loop") and r.get("truth_rms_mm")]
+    parts = []
+    if closed:
+        parts.append(
+            f"Closed loop the truth error is {min(closed):.3f}–{max(closed):.3f} mm RMS whatever the arm's errors: the "
+            f"reference moves {SPEED_MM_S:g} mm/s × {DT * 1e3:g} ms = {SPEED_MM_S * DT:.2f} mm per tick and the robot "
+            "reaches a tick's command during the next step, the rest is the camera's noise in the bias estimate."
+        )
+    opened = {
+        b["scale"]: [r["truth_rms_mm"] for r in b["runs"] if r.get("closed_loop") is False and r.get("truth_rms_mm")]
+        for b in track
+    }
+    opened = {k: v for k, v in opened.items() if v}
+    if opened:
+        parts.append(
+            "Open loop it is what the nominal model with the calibration in force gets wrong about the built arm ("
+            + ", ".join(f"{max(v):.2f} mm RMS at {'–' if k is None else f'{k:g}'}" for k, v in opened.items())
+            + "): the calibration's poses are a perfect arm's, so it cannot absorb the arm's errors, and the camera's "
+            "bias estimate is what removes them."
+        )
+    stopped = [b for b in track if "refused" in b or any(r.get("ticks") == 0 for r in b["runs"])]
+    for b in stopped:
+        why = b.get("refused") or next(r.get("reason") or r.get("refused") for r in b["runs"] if r.get("ticks") == 0)
+        parts.append(
+            f"At {b['scale']:g} no task reaches `following` ({why}): the supervisor's camera–kinematics consistency "
+            "guard (2 mm) is what bounds the arm errors a task can run with, not the closed loop."
+        )
+    return " ".join(parts)
+
+
 def fmt(v, digits: int = 3) -> str:
     return "–" if v is None else f"{v:.{digits}f}"
 
@@ -549,7 +605,7 @@ def main(argv: list[str] | None = None) -> int:
         type=float,
         nargs="+",
         default=None,
-        help="table 1's simulated arm error scales (Settings.sim_arm_errors; default: 0, its default, twice that, 0.5)",
+        help="table 1's simulated arm error scales (Settings.sim_arm_errors; default 0, its default, 2x, 0.5, 1)",
     )
     ap.add_argument("--no-process", action="store_true", help="table 2 in-process only (no uvicorn server)")
     args = ap.parse_args(argv)
@@ -557,7 +613,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("these Settings have no sim_arm_errors: the simulator has no arm errors to scale")
     if HAS_ARM_ERRORS:
         default = float(Settings.model_fields["sim_arm_errors"].default)
-        scales = args.sim_arm_errors or sorted({0.0, default, 2 * default, 0.5})
+        scales = args.sim_arm_errors or sorted({0.0, default, 2 * default, 0.5, 1.0})
     else:
         scales = [None]
     n_msg = 300 if args.quick else 1000
@@ -616,7 +672,7 @@ def main(argv: list[str] | None = None) -> int:
     t2 = []
     for where, res in lat.items():
         if "error" in res:
-            t2.append([where, "–", "–", "–", "–", "–", f"not measured: {res['error']}"])
+            t2.append([where, "–", "–", "–", "–", "–", "–", "–", "–", f"not measured: {res['error']}"])
             continue
         for kind, label in (("rest", "POST /teleop"), ("ws", "WS teleop message")):
             s = res[kind]
@@ -628,6 +684,9 @@ def main(argv: list[str] | None = None) -> int:
                     fmt(s["p50_ms"], 2),
                     fmt(s["p99_ms"], 2),
                     fmt(s["max_ms"], 2),
+                    f"{fmt(s['to_controller']['p50_ms'], 2)} / {fmt(s['to_controller']['p99_ms'], 2)}",
+                    f"{fmt(s['in_controller']['p50_ms'], 2)} / {fmt(s['in_controller']['p99_ms'], 2)}",
+                    "; ".join(s["holds"]) or "none",
                     common.verdict(s["p99_ms"] is not None and s["p99_ms"] <= TARGET_P99_MS),
                 ]
             )
@@ -695,6 +754,8 @@ def main(argv: list[str] | None = None) -> int:
             t1,
         ),
         "",
+        track_note(track),
+        "",
         "## 2. Teleop message → commanded motion",
         "",
         f"In `tele_surgical`, engaged; {n_msg:,} messages per row at {MSG_HZ:g} Hz (a {HAND_RADIUS_MM:g} mm hand "
@@ -706,8 +767,29 @@ def main(argv: list[str] | None = None) -> int:
         f"rendering beside it, on the same 2 cores as this client. Target: p99 ≤ {TARGET_P99_MS:g} ms.",
         "",
         common.md_table(
-            ["service", "input", "messages with a command", "p50 (ms)", "p99 (ms)", "max (ms)", "target"], t2
+            [
+                "service",
+                "input",
+                "messages with a command",
+                "p50 (ms)",
+                "p99 (ms)",
+                "max (ms)",
+                "to the controller p50 / p99 (ms)",
+                "in the controller p50 / p99 (ms)",
+                "holds (re-engaged)",
+                "target",
+            ],
+            t2,
         ),
+        "",
+        "The split is at the controller's `teleop_message` entry (wrapped like `command`): the way there is the "
+        "client, the transport, the server's parsing, routing, the token and the body's validation; the controller's "
+        "part is its lock (a tick may hold it), the mapping's step, the filter and the command. A WebSocket message "
+        "skips a request's per-message work, which is why it is the dashboard's path at ≥ 50 Hz. A hold (the "
+        "watchdog, stale tracking) latches by design until a fresh engage: the hand looks at GET /teleop every "
+        f"{Hand.CHECK_EVERY} messages and re-engages, and the messages sent while it held have no command (the "
+        "difference in the third column). The machine was shared (load average above): the tails are mostly "
+        "waiting for a core.",
         "",
         "## 3. CPU per controller tick with 100 regions",
         "",
@@ -746,7 +828,11 @@ def main(argv: list[str] | None = None) -> int:
         f"(`VelocityFilter.project_goal`: the distance and normal of every region, no bounding-sphere cull), timed "
         f"alone at the same positions: p50 {tele['regions_100']['goal_projection']['p50_us']:.0f} µs with 100 regions "
         f"(p99 {tele['regions_100']['goal_projection']['p99_us']:.0f} µs), "
-        f"{tele['no_regions']['goal_projection']['p50_us']:.0f} µs without."
+        f"{tele['no_regions']['goal_projection']['p50_us']:.0f} µs without. In a task's `following` only the "
+        "velocity filter looks at the regions, and its bounding-sphere bounds leave the far ones unqueried (below the "
+        "plain distance queries); the teleop tick also projects the goal out of every region, exactly, each tick: "
+        "that projection is the difference between the two rows. A region whose bounding sphere lies farther than "
+        "d_safe from the goal cannot move it, so the filter's cull would apply there too."
     )
     md.append("")
     res = {
