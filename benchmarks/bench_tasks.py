@@ -8,8 +8,10 @@
    ``runtime.motion.tick`` in this script) the true tool tip (``GET /sim/truth``'s:
    ``true_platform_pose()`` and the tool point) against the controller's reference at that time
    (``MotionController.reference_at``): RMS and max, mm; beside them the camera-measured error the
-   task reports (``tracking_error_mm``). With ``--sim-arm-errors`` (``Settings.sim_arm_errors``:
-   the simulated arm's kinematic errors, backlash and the camera's 30 ms latency) once per scale.
+   task reports (``tracking_error_mm``). Once per ``--sim-arm-errors`` scale (``Settings.sim_arm_errors``:
+   the simulated arm's kinematic errors, backlash and the camera's 30 ms latency), and at the
+   ``--captured-scales`` with a calibration captured through the simulator (``--captures``
+   captures of the capture plan: the built arm measured by the real front end).
 2. Teleop message → commanded motion latency in ``tele_surgical``: from a ``POST /teleop`` (and a
    WebSocket ``teleop`` message) leaving the client to the simulated robot's commanded target
    changing (``SimulatedRobot.command`` wrapped by this script, and by ``_teleop_server.py`` in the
@@ -22,7 +24,8 @@
    moving) and in a task's ``following``, against the same ticks without regions and the plain
    distance queries of the 100 regions at the same positions, measured in the same run.
 
-    PYTHONPATH=. python benchmarks/bench_tasks.py [--quick] [--sim-arm-errors 0 0.1] [--no-process] [--output DIR]
+    PYTHONPATH=. python benchmarks/bench_tasks.py [--quick] [--sim-arm-errors S ...] [--captured-scales S ...]
+        [--captures N] [--no-process] [--output DIR]
 
 The full run writes ``benchmarks/results/tasks.md`` and ``tasks.json``; ``--quick`` (one task pair,
 300 messages, fewer ticks) writes nothing unless ``--output`` is given.
@@ -100,16 +103,52 @@ def calibrate(svc) -> None:
     assert r.status_code == 200, r.text
 
 
-def tracking(scale: float | None, quick: bool) -> dict:
-    """Every (path, loop) run at one arm-error scale (None: the Settings have no such knob)."""
+def calibrate_by_capture(svc, captures: int) -> None:
+    """The guided calibration through the simulator: ``captures`` captures of the capture plan
+    (``POST /calibrations/{id}/capture``: the robot moves, the rig renders the built arm, the real
+    front end measures), solve, activate; back to ``standby``. :class:`RuntimeError` with the
+    service's answer when the solve or the activation is refused."""
+    sid = svc.new_session()
+    assert svc.post("/mode", json={"target": "calibrating"}).status_code == 200
+    for i in range(captures):
+        r = svc.post(f"/calibrations/{sid}/capture")
+        assert r.status_code == 201, f"capture {i}: {r.text}"
+    svc.post("/mode", json={"target": "standby"})
+    for step in ("solve", "activate"):
+        r = svc.post(f"/calibrations/{sid}/{step}")
+        if r.status_code != 200:
+            raise RuntimeError(f"{step} refused ({r.status_code}): {r.json().get('detail')}")
+
+
+def tracking(scale: float | None, quick: bool, captures: int = 0) -> dict:
+    """Every (path, loop) run at one arm-error scale (None: the Settings have no such knob), with
+    the API tests' calibration, or with ``captures`` > 0 one captured through the simulator."""
     from app.services.sim import truth
     from tests.app.api.service_support import running_service
 
     extra = {} if scale is None else {"sim_arm_errors": scale}
-    out: dict = {"scale": scale, "runs": []}
+    out: dict = {
+        "scale": scale,
+        "calibration": f"{captures} captures" if captures else "12 simulated poses",
+        "runs": [],
+    }
     with tempfile.TemporaryDirectory() as tmp, running_service(Path(tmp), stepped_speedup=8.0, **extra) as svc:
         rt = svc.app.state.runtime
-        calibrate(svc)
+        if captures:
+            try:
+                calibrate_by_capture(svc, captures)
+            except RuntimeError as exc:
+                out["refused"] = str(exc)
+                return out
+            # The captures left the arm at the plan's last pose: back to the simulator's start pose (a
+            # set-up step, the simulator's own command) so the tasks run where the others did.
+            sim = rt.hardware.robot
+            sim.command(*sim.home)
+            svc.wait_for(lambda: sim.at(*sim.home), timeout_s=30.0, what="the start pose")
+            t_home = rt.clock()
+            svc.wait_for(lambda: rt.clock() > t_home + 0.5, what="frames of the arm standing")
+        else:
+            calibrate(svc)
         r = svc.post("/mode", role="surgeon", json={"target": "active"})
         if r.status_code != 200:
             out["refused"] = f"POST /mode active: {r.status_code}, {r.json().get('detail')}"
@@ -560,6 +599,17 @@ def tick_section(n_ticks: int, rng: np.random.Generator) -> list[dict]:
 
 
 # =================================================================================== report
+def holds_text(holds: list[str]) -> str:
+    """The holds a hand met, counted by reason (the reason up to its colon)."""
+    if not holds:
+        return "none"
+    counts: dict[str, int] = {}
+    for h in holds:
+        key = h.split(":")[0]
+        counts[key] = counts.get(key, 0) + 1
+    return "; ".join(f"{n}× {k}" for k, n in counts.items())
+
+
 def track_note(track: list[dict]) -> str:
     """Table 1's interpretation, from its numbers."""
     closed = [r["truth_rms_mm"] for b in track for r in b["runs"] if r.get("closed_loop") and r.get("truth_rms_mm")]
@@ -570,24 +620,45 @@ def track_note(track: list[dict]) -> str:
             f"reference moves {SPEED_MM_S:g} mm/s × {DT * 1e3:g} ms = {SPEED_MM_S * DT:.2f} mm per tick and the robot "
             "reaches a tick's command during the next step, the rest is the camera's noise in the bias estimate."
         )
-    opened = {
-        b["scale"]: [r["truth_rms_mm"] for r in b["runs"] if r.get("closed_loop") is False and r.get("truth_rms_mm")]
-        for b in track
-    }
-    opened = {k: v for k, v in opened.items() if v}
-    if opened:
+
+    def label(b: dict) -> str:
+        return "–" if b["scale"] is None else f"{b['scale']:g}"
+
+    def open_rms(blocks: list[dict]) -> list[str]:
+        out = []
+        for b in blocks:
+            v = [r["truth_rms_mm"] for r in b["runs"] if r.get("closed_loop") is False and r.get("truth_rms_mm")]
+            if v:
+                out.append(f"{max(v):.2f} mm RMS at {label(b)}")
+        return out
+
+    posed = open_rms([b for b in track if b["calibration"] == "12 simulated poses"])
+    if posed:
         parts.append(
             "Open loop it is what the nominal model with the calibration in force gets wrong about the built arm ("
-            + ", ".join(f"{max(v):.2f} mm RMS at {'–' if k is None else f'{k:g}'}" for k, v in opened.items())
-            + "): the calibration's poses are a perfect arm's, so it cannot absorb the arm's errors, and the camera's "
-            "bias estimate is what removes them."
+            + ", ".join(posed)
+            + "): that calibration's poses are a perfect arm's, so it cannot absorb the arm's errors, and the "
+            "camera's bias estimate is what removes them."
+        )
+    captured = [b for b in track if b["calibration"] != "12 simulated poses"]
+    if open_rms(captured):
+        parts.append(
+            "Calibrated through the simulator's own captures (the built arm measured), the open loop errs "
+            + ", ".join(f"{x} ({b['calibration']})" for x, b in zip(open_rms(captured), captured, strict=False))
+            + ": the identified T_a, T_b absorb part of the arm's errors."
         )
     stopped = [b for b in track if "refused" in b or any(r.get("ticks") == 0 for r in b["runs"])]
     for b in stopped:
         why = b.get("refused") or next(r.get("reason") or r.get("refused") for r in b["runs"] if r.get("ticks") == 0)
+        guard = "camera_agrees_with_kinematics" in why
         parts.append(
-            f"At {b['scale']:g} no task reaches `following` ({why}): the supervisor's camera–kinematics consistency "
-            "guard (2 mm) is what bounds the arm errors a task can run with, not the closed loop."
+            f"At {label(b)} ({b['calibration']}) no task reaches `following` ({why})"
+            + (
+                ": the supervisor's camera–kinematics consistency guard (2 mm) is what bounds the arm errors a task "
+                "can run with, not the closed loop."
+                if guard
+                else "."
+            )
         )
     return " ".join(parts)
 
@@ -605,28 +676,42 @@ def main(argv: list[str] | None = None) -> int:
         type=float,
         nargs="+",
         default=None,
-        help="table 1's simulated arm error scales (Settings.sim_arm_errors; default 0, its default, 2x, 0.5, 1)",
+        help="table 1's simulated arm error scales (Settings.sim_arm_errors; default 0, its default, 0.5, 1)",
     )
+    ap.add_argument(
+        "--captured-scales",
+        type=float,
+        nargs="*",
+        default=None,
+        help="table 1 also with a calibration captured through the simulator at these scales (default: the default's)",
+    )
+    ap.add_argument("--captures", type=int, default=30, help="captures of that calibration (default 30)")
     ap.add_argument("--no-process", action="store_true", help="table 2 in-process only (no uvicorn server)")
     args = ap.parse_args(argv)
     if args.sim_arm_errors and not HAS_ARM_ERRORS:
         ap.error("these Settings have no sim_arm_errors: the simulator has no arm errors to scale")
     if HAS_ARM_ERRORS:
         default = float(Settings.model_fields["sim_arm_errors"].default)
-        scales = args.sim_arm_errors or sorted({0.0, default, 2 * default, 0.5, 1.0})
+        scales = args.sim_arm_errors or sorted({0.0, default, 0.5, 1.0})
+        captured = [default] if args.captured_scales is None else args.captured_scales
     else:
-        scales = [None]
+        scales, captured = [None], []
+    if args.quick:
+        captured = []
     n_msg = 300 if args.quick else 1000
     n_ticks = 200 if args.quick else 700
     t_start = time.perf_counter()
     load_before = os.getloadavg()[0]
     print("1. tracking", flush=True)
     track = [tracking(s, args.quick) for s in scales]
+    track += [tracking(s, args.quick, args.captures) for s in captured]
     print("2. teleop latency", flush=True)
-    lat = {"in-process (TestClient)": latency_in_process(n_msg)}
+    load = os.getloadavg()[0]
+    lat = {"in-process (TestClient)": {**latency_in_process(n_msg), "load": load}}
     if not args.no_process:
         try:
-            lat["uvicorn process"] = latency_process(n_msg)
+            load = os.getloadavg()[0]
+            lat["uvicorn process"] = {**latency_process(n_msg), "load": load}
         except Exception as exc:  # reported, not hidden: the table says why the row is missing
             lat["uvicorn process"] = {"error": f"{type(exc).__name__}: {exc}"[:500]}
     print(f"  {lat}", flush=True)
@@ -641,6 +726,8 @@ def main(argv: list[str] | None = None) -> int:
     t1 = []
     for block in track:
         scale = "–" if block["scale"] is None else f"{block['scale']:g}"
+        if block["calibration"] != "12 simulated poses":
+            scale += f", {block['calibration']}"
         if "refused" in block:
             t1.append([scale, "–", "–", block["refused"], "–", "–", "–", "–", "–"])
             continue
@@ -672,7 +759,7 @@ def main(argv: list[str] | None = None) -> int:
     t2 = []
     for where, res in lat.items():
         if "error" in res:
-            t2.append([where, "–", "–", "–", "–", "–", "–", "–", "–", f"not measured: {res['error']}"])
+            t2.append([where, "–", "–", "–", "–", "–", "–", "–", "–", "–", f"not measured: {res['error']}"])
             continue
         for kind, label in (("rest", "POST /teleop"), ("ws", "WS teleop message")):
             s = res[kind]
@@ -686,7 +773,8 @@ def main(argv: list[str] | None = None) -> int:
                     fmt(s["max_ms"], 2),
                     f"{fmt(s['to_controller']['p50_ms'], 2)} / {fmt(s['to_controller']['p99_ms'], 2)}",
                     f"{fmt(s['in_controller']['p50_ms'], 2)} / {fmt(s['in_controller']['p99_ms'], 2)}",
-                    "; ".join(s["holds"]) or "none",
+                    holds_text(s["holds"]),
+                    f"{res['load']:.1f}",
                     common.verdict(s["p99_ms"] is not None and s["p99_ms"] <= TARGET_P99_MS),
                 ]
             )
@@ -733,7 +821,9 @@ def main(argv: list[str] | None = None) -> int:
         "",
         "The service in-process on stepped time (50 Hz ticks, the camera rendered and tracked at 30 Hz by the real "
         "front end), a calibration in force (the API tests' 12 simulated poses at the simulator's truth, solve, "
-        f"activate), `active`; each task at {SPEED_MM_S:g} mm/s through the tool's starting position, in the camera "
+        'activate; rows marked "N captures": the guided calibration instead, N captures of the capture plan '
+        "through the simulator — the rig renders the built arm, the real front end measures — solve, activate), "
+        f"`active`; each task at {SPEED_MM_S:g} mm/s through the tool's starting position, in the camera "
         "frame. Truth: every tick of `following`, the simulator's true tool tip (`/sim/truth`) against the "
         "controller's reference at that moment (`MotionController.reference_at`); camera: the error the task reports "
         "(the tracked tool tip of each frame against the reference at its capture time; samples). "
@@ -777,6 +867,7 @@ def main(argv: list[str] | None = None) -> int:
                 "to the controller p50 / p99 (ms)",
                 "in the controller p50 / p99 (ms)",
                 "holds (re-engaged)",
+                "load (1-min)",
                 "target",
             ],
             t2,
@@ -788,8 +879,8 @@ def main(argv: list[str] | None = None) -> int:
         "skips a request's per-message work, which is why it is the dashboard's path at ≥ 50 Hz. A hold (the "
         "watchdog, stale tracking) latches by design until a fresh engage: the hand looks at GET /teleop every "
         f"{Hand.CHECK_EVERY} messages and re-engages, and the messages sent while it held have no command (the "
-        "difference in the third column). The machine was shared (load average above): the tails are mostly "
-        "waiting for a core.",
+        "difference in the third column). The machine was shared (the 1-min load average when the row started; "
+        "2 cores): the tails, and the holds, are mostly threads waiting for a core.",
         "",
         "## 3. CPU per controller tick with 100 regions",
         "",
