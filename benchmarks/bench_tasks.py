@@ -640,12 +640,14 @@ def track_note(track: list[dict]) -> str:
             + "): that calibration's poses are a perfect arm's, so it cannot absorb the arm's errors, and the "
             "camera's bias estimate is what removes them."
         )
-    captured = [b for b in track if b["calibration"] != "12 simulated poses"]
-    if open_rms(captured):
+    captured = [b for b in track if b["calibration"] != "12 simulated poses" and open_rms([b])]
+    if captured:
         parts.append(
-            "Calibrated through the simulator's own captures (the built arm measured), the open loop errs "
-            + ", ".join(f"{x} ({b['calibration']})" for x, b in zip(open_rms(captured), captured, strict=False))
-            + ": the identified T_a, T_b absorb part of the arm's errors."
+            "Calibrated through the simulator's own captures instead (the built arm measured by the front end), "
+            "the open loop errs "
+            + ", ".join(f"{open_rms([b])[0]} ({b['calibration']})" for b in captured)
+            + ": T_a and T_b are two rigid transforms, the arm's errors depend on its configuration, and the "
+            "camera's bias is what takes them out here too."
         )
     stopped = [b for b in track if "refused" in b or any(r.get("ticks") == 0 for r in b["runs"])]
     for b in stopped:
