@@ -7,7 +7,8 @@
    ``closed_loop`` true and false. Every tick of the ``following`` phase (a wrapper of
    ``runtime.motion.tick`` in this script) the true tool tip (``GET /sim/truth``'s:
    ``true_platform_pose()`` and the tool point) against the controller's reference at that time
-   (``MotionController.reference_at``): RMS and max, mm; beside them the camera-measured error the
+   (``MotionController.reference_now()``, main's read-only accessor; before it, the controller's
+   reference record at that time): RMS and max, mm; beside them the camera-measured error the
    task reports (``tracking_error_mm``). Once per ``--sim-arm-errors`` scale (``Settings.sim_arm_errors``:
    the simulated arm's kinematic errors, backlash and the camera's 30 ms latency), and at the
    ``--captured-scales`` with a calibration captured through the simulator (``--captures``
@@ -103,6 +104,17 @@ def calibrate(svc) -> None:
     assert r.status_code == 200, r.text
 
 
+def reference_after_tick(motion: MotionController, t: float) -> np.ndarray | None:
+    """The path point (3,) camera frame, mm, the controller's reference is at right after its tick at
+    ``t`` (None outside ``following``): ``reference_now()`` where the controller has it, else its
+    reference record at ``t`` (read on the ticking thread, right after the tick: the same point)."""
+    now = getattr(motion, "reference_now", None)
+    if now is not None:
+        return now()
+    ref = motion._reference_at(t)
+    return None if ref is None else ref.copy()
+
+
 def calibrate_by_capture(svc, captures: int) -> None:
     """The guided calibration through the simulator: ``captures`` captures of the capture plan
     (``POST /calibrations/{id}/capture``: the robot moves, the rig renders the built arm, the real
@@ -164,7 +176,7 @@ def tracking(scale: float | None, quick: bool, captures: int = 0) -> dict:
             if not recording.is_set():
                 return
             t = rt.clock()
-            ref = motion.reference_at(t)
+            ref = reference_after_tick(motion, t)
             if ref is not None:
                 samples.append((t, np.asarray(truth(rt)["tool_tip_camera_mm"]), ref))
 
@@ -827,7 +839,9 @@ def main(argv: list[str] | None = None) -> int:
         "through the simulator — the rig renders the built arm, the real front end measures — solve, activate), "
         f"`active`; each task at {SPEED_MM_S:g} mm/s through the tool's starting position, in the camera "
         "frame. Truth: every tick of `following`, the simulator's true tool tip (`/sim/truth`) against the "
-        "controller's reference at that moment (`MotionController.reference_at`); camera: the error the task reports "
+        "controller's reference at that moment (its last commanded path point: `MotionController.reference_now()`, "
+        "or on a controller without it its reference record at that time, the same point); camera: the error the "
+        "task reports "
         "(the tracked tool tip of each frame against the reference at its capture time; samples). "
         f"{arm}. Target (closed loop): ≤ {TARGET_RMS_MM} mm RMS and ≤ {TARGET_MAX_MM} mm max.",
         "",

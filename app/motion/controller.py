@@ -394,14 +394,6 @@ class MotionController:
                         task.last_error_mm = task.record.add(captured, tool, target)
                     task.last_tool_mm = np.asarray(tool, float)
 
-    def reference_at(self, t: float) -> Array | None:
-        """Read-only: the path point (3,) camera frame, mm, the running task's reference was at at
-        time ``t`` of the clock, None outside ``following`` (what an outside check judges the true
-        tool against: ``benchmarks/bench_tasks.py``)."""
-        with self._lock:
-            ref = self._reference_at(t)
-            return None if ref is None else ref.copy()
-
     def _reference_at(self, t: float) -> Array | None:
         """The path point the reference was at, at time ``t`` (None outside ``following``)."""
         ref = None
