@@ -122,9 +122,14 @@ def calibrate_by_capture(svc, captures: int) -> None:
     service's answer when the solve or the activation is refused."""
     sid = svc.new_session()
     assert svc.post("/mode", json={"target": "calibrating"}).status_code == 200
-    for i in range(captures):
+    done = tries = 0
+    while done < captures:  # a pose whose frame the front end refuses (422) is tried again, a few times
+        tries += 1
         r = svc.post(f"/calibrations/{sid}/capture")
-        assert r.status_code == 201, f"capture {i}: {r.text}"
+        if r.status_code == 201:
+            done += 1
+        elif r.status_code != 422 or tries > captures + 10:
+            raise RuntimeError(f"capture {done + 1} refused ({r.status_code}): {r.json().get('detail')}")
     svc.post("/mode", json={"target": "standby"})
     for step in ("solve", "activate"):
         r = svc.post(f"/calibrations/{sid}/{step}")
