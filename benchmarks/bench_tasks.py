@@ -7,7 +7,7 @@
    ``closed_loop`` true and false. Every tick of the ``following`` phase (a wrapper of
    ``runtime.motion.tick`` in this script) the true tool tip (``GET /sim/truth``'s:
    ``true_platform_pose()`` and the tool point) against the controller's reference at that time
-   (``MotionController.reference_now()``, main's read-only accessor; before it, the controller's
+   (``MotionController.reference_now``, main's read-only accessor; before it, the controller's
    reference record at that time): RMS and max, mm; beside them the camera-measured error the
    task reports (``tracking_error_mm``). Once per ``--sim-arm-errors`` scale (``Settings.sim_arm_errors``:
    the simulated arm's kinematic errors, backlash and the camera's 30 ms latency), and at the
@@ -106,11 +106,11 @@ def calibrate(svc) -> None:
 
 def reference_after_tick(motion: MotionController, t: float) -> np.ndarray | None:
     """The path point (3,) camera frame, mm, the controller's reference is at right after its tick at
-    ``t`` (None outside ``following``): ``reference_now()`` where the controller has it, else its
+    ``t`` (None outside ``following``): ``reference_now`` where the controller has it, else its
     reference record at ``t`` (read on the ticking thread, right after the tick: the same point)."""
-    now = getattr(motion, "reference_now", None)
-    if now is not None:
-        return now()
+    if hasattr(type(motion), "reference_now"):  # main's: a read-only property
+        ref = motion.reference_now
+        return ref() if callable(ref) else ref
     ref = motion._reference_at(t)
     return None if ref is None else ref.copy()
 
@@ -844,7 +844,7 @@ def main(argv: list[str] | None = None) -> int:
         "through the simulator — the rig renders the built arm, the real front end measures — solve, activate), "
         f"`active`; each task at {SPEED_MM_S:g} mm/s through the tool's starting position, in the camera "
         "frame. Truth: every tick of `following`, the simulator's true tool tip (`/sim/truth`) against the "
-        "controller's reference at that moment (its last commanded path point: `MotionController.reference_now()`, "
+        "controller's reference at that moment (its last commanded path point: `MotionController.reference_now`, "
         "or on a controller without it its reference record at that time, the same point); camera: the error the "
         "task reports "
         "(the tracked tool tip of each frame against the reference at its capture time; samples). "
