@@ -668,7 +668,10 @@ def track_note(track: list[dict]) -> str:
         )
     stopped = [b for b in track if "refused" in b or any(r.get("ticks") == 0 for r in b["runs"])]
     for b in stopped:
-        why = b.get("refused") or next(r.get("reason") or r.get("refused") for r in b["runs"] if r.get("ticks") == 0)
+        why = b.get("refused") or next(
+            (r.get("reason") or r.get("refused") for r in b["runs"] if r.get("ticks") == 0), None
+        )
+        why = why or "no tick of `following` sampled"
         guard = "camera_agrees_with_kinematics" in why
         parts.append(
             f"At {label(b)} ({b['calibration']}) no task reaches `following` ({why})"
