@@ -184,19 +184,23 @@ class VelocityFilter:
     def project_goal(self, goal: ArrayLike, *, passes: int = 8) -> tuple[Array, bool]:
         """A goal (3,) within the margin of a region moved out to the margin along the region's
         normal; ``(goal', ok)``, ``ok`` False when overlapping regions keep pushing it back in
-        (the velocity filter still keeps the tool out)."""
+        (the velocity filter still keeps the tool out). Only regions whose bounding sphere comes
+        within the margin of the goal are queried (the others cannot hold it)."""
         g = np.asarray(goal, dtype=float).copy()
         m = self.config.d_safe_mm
+        near = lambda q: [  # noqa: E731 — regions whose lower bound is within the margin of q
+            self.regions[i] for i in np.flatnonzero(np.linalg.norm(self._centres - q, axis=1) - self._radii < m)
+        ]
         for _ in range(passes):
             moved = False
-            for r in self.regions:
+            for r in near(g):
                 s = region_state(r, g)
                 if s.distance_mm < m:
                     g = g + (m - s.distance_mm + 1e-6) * s.normal
                     moved = True
             if not moved:
                 return g, True
-        return g, all(r.distance(g) >= m for r in self.regions)
+        return g, all(r.distance(g) >= m for r in near(g))
 
     def filter(
         self,
