@@ -940,14 +940,14 @@ def main(argv: list[str] | None = None) -> int:
         f"A teleop message handled (`teleop_message`, after the tick at the same instant: the mapping's step has no "
         f"time to integrate, the command repeats): p50 {m0['p50_us']:.0f} µs without regions, {m1['p50_us']:.0f} µs "
         f"with 100 (p99 {m0['p99_us']:.0f} / {m1['p99_us']:.0f} µs). The teleop tick's goal projection "
-        f"(`VelocityFilter.project_goal`: the distance and normal of every region, no bounding-sphere cull), timed "
+        f"(`VelocityFilter.project_goal`: the exact distance and normal of the regions whose bounding sphere comes "
+        f"within d_safe of the goal; before that cull it queried all 100 and took 7.7 ms p50), timed "
         f"alone at the same positions: p50 {tele['regions_100']['goal_projection']['p50_us']:.0f} µs with 100 regions "
         f"(p99 {tele['regions_100']['goal_projection']['p99_us']:.0f} µs), "
         f"{tele['no_regions']['goal_projection']['p50_us']:.0f} µs without. In a task's `following` only the "
-        "velocity filter looks at the regions, and its bounding-sphere bounds leave the far ones unqueried (below the "
-        "plain distance queries); the teleop tick also projects the goal out of every region, exactly, each tick: "
-        "that projection is the difference between the two rows. A region whose bounding sphere lies farther than "
-        "d_safe from the goal cannot move it, so the filter's cull would apply there too."
+        "velocity filter looks at the regions; in teleoperation the goal's projection too. Both bound every region "
+        "by its bounding sphere and query exactly only those that could act, so a tick with 100 regions costs about "
+        "what the plain distance queries of the supervisor's clearance do, or less."
     )
     md.append("")
     res = {
