@@ -213,7 +213,11 @@ def register(
             iso = np.broadcast_to((fle_used**2 / 3) * np.eye(3), (n, 3, 3))
             pose_cov = unweighted_pose_covariance(T_paired, X, iso)
         pose_cov = pose_cov + common_error_pose_covariance(
-            T_paired, X, R, S_delta, None if covariances is None else C  # C: checked above
+            T_paired,
+            X,
+            R,
+            S_delta,
+            None if covariances is None else C,  # C: checked above
         )
     warnings += guards.symmetry_warnings(X, Y, fle_used)
     res_paired = residuals(T_paired, X, Y)
