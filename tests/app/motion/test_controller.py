@@ -30,7 +30,7 @@ from hypothesis import Phase, example, given, settings
 from hypothesis import strategies as st
 
 from app.errors import Conflict, ModeRefused
-from app.hardware import SimulatedRobot, simulator_truth
+from app.hardware import HandReading, SimulatedRobot, simulator_truth
 from app.motion.controller import PLACE_SPEED_MM_S, TELEOP_MIN_SPEED_MM_S, MotionController
 from app.stepped import SteppedClock
 from app.supervisor import Box, CalibrationInForce, Event, Mode, PoseAgeBudget, Sphere, Supervisor, SupervisorConfig
@@ -442,6 +442,55 @@ def test_the_watchdog_holds_and_stays_latched_until_the_deadman_is_pressed_again
     hand.move((1.0, 0.0, 0.0), 10)
     hand.hold(0.6)
     assert np.linalg.norm(bench.tool() - before - [2.0, 0.0, 0.0]) < 0.2
+
+
+class StreamingHand:
+    """A hand controller at the adapter's boundary (``app.hardware.HandController``): absolute
+    positions sampled on the bench's clock, as a haptic arm or an OpenIGTLink stream would give."""
+
+    def __init__(self, bench: Bench):
+        self.bench, self.seq, self.position, self.deadman, self.fail = bench, 0, np.zeros(3), False, None
+
+    def read(self) -> HandReading | None:
+        if self.fail is not None:
+            raise OSError(self.fail)
+        self.seq += 1
+        return HandReading(self.seq, self.bench.clock(), self.position.copy(), self.deadman)
+
+
+def test_a_hand_controller_drives_the_tool_and_a_failed_read_holds_until_a_fresh_engage():
+    bench = _teleop_bench(12)
+    device = StreamingHand(bench)
+    bench.ctl.hand = device
+    start = bench.tool()
+    device.deadman = True
+    for _ in range(50):  # 1 s: the hand 20 mm along y at 20 mm/s
+        device.position = device.position + [0.0, 0.4, 0.0]
+        bench.step()
+    bench.run(0.5)
+    np.testing.assert_allclose(bench.tool() - start, [0.0, 0.2 * 20.0, 0.0], atol=0.2)
+    with pytest.raises(Conflict):  # one source drives one mapping
+        bench.teleop(1, (1.0, 0.0, 0.0))
+    device.fail = "the haptic arm's USB link dropped"
+    bench.step()
+    status = bench.ctl.teleop_status()
+    assert not status["engaged"] and "USB link dropped" in status["hold_reason"], status
+    device.fail = None
+    held = bench.tool()
+    for _ in range(25):  # readings again, the deadman still pressed: latched, nothing moves
+        device.position = device.position + [0.4, 0.0, 0.0]
+        bench.step()
+    assert not bench.ctl.teleop_status()["engaged"]
+    np.testing.assert_allclose(bench.tool(), held, atol=0.05)
+    device.deadman = False
+    bench.step()
+    device.deadman = True
+    for _ in range(25):  # a fresh engage: it moves again, from where it held (no jump)
+        device.position = device.position + [0.4, 0.0, 0.0]
+        bench.step()
+    bench.run(0.5)
+    assert bench.ctl.teleop_status()["engaged"]
+    np.testing.assert_allclose(bench.tool() - held, [0.2 * 10.0, 0.0, 0.0], atol=0.2)
 
 
 def test_clutch_reindexes_the_scale_changes_only_clutched_and_old_messages_are_ignored():
