@@ -18,6 +18,8 @@ camera controls assume, so the robot's millimetres are scaled by :data:`~.geomet
                                       trace (measured tool points) coloured by tracking error
     /camera/constraint, _label        teleoperation: an arrow along the acting region's normal at the tool
                                       (the regions the constraint names are highlighted)
+    /camera/teleop_gizmo              teleoperation: a translation gizmo at the tool; dragging it is the hand
+                                      (deadman held for the drag: :mod:`app.motion.gizmo`)
 
 Nodes are created once (their handles in :class:`SceneHandles`); a loop (:attr:`Viewer.RATE_HZ`)
 reads the runtime, compares with what it last sent and assigns only the props that changed, all
@@ -44,6 +46,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from app.motion.gizmo import GizmoTeleop
 from app.supervisor.regions import Region, nearest_region
 
 from .geometry import (
@@ -120,6 +123,7 @@ class SceneHandles:
     task_trace: viser.LineSegmentsHandle
     constraint: viser.LineSegmentsHandle
     constraint_label: viser.LabelHandle
+    teleop_gizmo: viser.TransformControlsHandle  # tele-surgical: drag it to move the tool (app.motion.gizmo)
 
 
 def _same_regions(a: Sequence[Region] | None, b: Sequence[Region]) -> bool:
@@ -293,6 +297,14 @@ class Viewer:
         h["constraint_label"] = sc.add_label(
             "/camera/constraint_label", "", font_screen_scale=0.8, anchor="top-left", visible=False
         )
+        h["teleop_gizmo"] = gizmo = sc.add_transform_controls(
+            "/camera/teleop_gizmo", scale=0.04, disable_rotations=True, depth_test=False, visible=False
+        )
+        self.gizmo = GizmoTeleop(self.runtime.motion, self.runtime.clock) if hasattr(self.runtime, "motion") else None
+        if self.gizmo is not None:
+            gizmo.on_drag_start(lambda _e: self.gizmo.start(gizmo.position))
+            gizmo.on_update(lambda _e: self.gizmo.moved(gizmo.position))
+            gizmo.on_drag_end(lambda _e: self.gizmo.end())
         self._h = SceneHandles(**h)
         # Keep the robot upright: its base's +z (the first joint's axis) is up in the camera frame.
         up = T_a[:3, :3] @ np.array([0.0, 0.0, 1.0])
@@ -779,7 +791,9 @@ class Viewer:
         """The current task's path and trace, and the teleoperation's constraint (nothing without
         the runtime's motion controller)."""
         motion = getattr(self.runtime, "motion", None)
-        return [] if motion is None else self._plan_task(motion) + self._plan_constraint(motion)
+        if motion is None:
+            return []
+        return self._plan_task(motion) + self._plan_constraint(motion) + self._plan_gizmo()
 
     def _plan_task(self, motion) -> list[Callable[[], None]]:
         h, ops = self._h, []
@@ -854,6 +868,26 @@ class Viewer:
                     visible=True,
                 )
             )
+        return ops
+
+    def _plan_gizmo(self) -> list[Callable[[], None]]:
+        """The drag gizmo: shown in tele-surgical mode; while not dragged it sits at the tool; while
+        dragged (and held still) the operator's presence is renewed (the teleop watchdog)."""
+        g = self.gizmo
+        if g is None:
+            return []
+        tele = self.runtime.supervisor.mode.value == "tele_surgical"
+        if not tele and g.dragging:
+            g.end()
+        if g.dragging:
+            g.heartbeat()
+            return []
+        ops = []
+        if self._changed("motion", "gizmo_visible", tele):
+            ops.append(partial(_assign, self._h.teleop_gizmo, visible=tele))
+        tool = self.runtime.supervisor.tool_position() if tele else None
+        if tool is not None and self._changed("motion", "gizmo_at", np.round(np.asarray(tool), 1)):
+            ops.append(partial(_assign, self._h.teleop_gizmo, position=np.asarray(tool, float) * MM))
         return ops
 
     def _highlight_regions(self, active: set[str]) -> None:

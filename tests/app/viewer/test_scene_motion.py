@@ -146,3 +146,42 @@ def test_the_constraint_highlights_its_region_and_points_out_of_it(svc):
     # Out of tele-surgical: the arrow hidden, the region's own colour back.
     _frames(svc, 3)
     assert not arrow.visible
+
+
+def test_dragging_the_gizmo_teleoperates_and_its_end_holds(svc):
+    """The drag gizmo, driven as viser's drag callbacks drive it (start, moves, end): the deadman
+    held for the drag, the tool moved by scale · the drag, a still held gizmo kept engaged past the
+    200 ms watchdog by the viewer's loop, the drag's end holding the robot."""
+    svc.restore()
+    viewer = svc.app.state.viewer
+    gizmo = _node(svc, "/camera/teleop_gizmo")
+    _frames(svc)
+    assert not gizmo.visible  # standby: no gizmo
+    assert svc.post("/mode/takeover", role="surgeon").status_code == 200
+    try:
+        _frames(svc)
+        tool = np.asarray(svc.get("/tool").json()["position_mm"])
+        assert gizmo.visible
+        np.testing.assert_allclose(np.asarray(gizmo.position) / MM, tool, atol=0.2)  # at the tool
+        truth = lambda: np.asarray(svc.get("/sim/truth", role="admin").json()["tool_tip_camera_mm"])  # noqa: E731
+        start = truth()
+        at = np.asarray(gizmo.position, float)
+        viewer.gizmo.start(at)
+        assert svc.get("/teleop").json()["engaged"]
+        for k in range(1, 21):  # a 20 mm drag along x
+            viewer.gizmo.moved(at + np.array([k * 1.0, 0.0, 0.0]) * MM)
+            _frames(svc, 1)
+        clock = svc.app.state.runtime.clock
+        still_from = clock()
+        svc.wait_for(lambda: clock() - still_from > 0.6, timeout_s=5, what="0.6 s of a still, held gizmo")
+        status = svc.get("/teleop").json()
+        assert status["engaged"], status  # the viewer's heartbeat kept the operator present
+        np.testing.assert_allclose(truth() - start, [0.2 * 20.0, 0.0, 0.0], atol=0.3)
+        viewer.gizmo.end()
+        status = svc.get("/teleop").json()
+        assert not status["engaged"] and status["hold_reason"] == "deadman released", status
+        _frames(svc)
+        np.testing.assert_allclose(np.asarray(gizmo.position) / MM, svc.get("/tool").json()["position_mm"], atol=0.3)
+    finally:
+        viewer.gizmo.end()
+        svc.to_standby()
