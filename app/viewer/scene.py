@@ -302,9 +302,17 @@ class Viewer:
         )
         self.gizmo = GizmoTeleop(self.runtime.motion, self.runtime.clock) if hasattr(self.runtime, "motion") else None
         if self.gizmo is not None:
-            gizmo.on_drag_start(lambda _e: self.gizmo.start(gizmo.position))
-            gizmo.on_update(lambda _e: self.gizmo.moved(gizmo.position))
-            gizmo.on_drag_end(lambda _e: self.gizmo.end())
+
+            async def on_gizmo(event) -> None:  # async: viser keeps the drag's phases in order
+                phase = getattr(event, "phase", "update")
+                if phase == "start":
+                    self.gizmo.start(gizmo.position)
+                elif phase == "end":
+                    self.gizmo.end()
+                else:
+                    self.gizmo.moved(gizmo.position)
+
+            gizmo.on_update(on_gizmo)
         self._h = SceneHandles(**h)
         # Keep the robot upright: its base's +z (the first joint's axis) is up in the camera frame.
         up = T_a[:3, :3] @ np.array([0.0, 0.0, 1.0])

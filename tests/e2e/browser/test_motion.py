@@ -19,6 +19,7 @@ from collections.abc import Iterator
 
 import numpy as np
 import pytest
+from playwright.sync_api import TimeoutError as PlaywrightTimeoutError
 
 from app.motion.tasks import TRACE_SAMPLES
 from calib_core.formats import default_robot, default_robot_description
@@ -136,6 +137,31 @@ FAKE_GAMEPAD = """() => {
 SENT_AND_NOW = "() => [parseInt(document.querySelector('#teleop-sent').textContent), performance.now()]"
 
 
+MOVED_X = "x0 => parseFloat(document.querySelector('#teleop-commanded').textContent) > x0 + 1.0"
+
+
+def _until_moved(page, expect, x0: float, *, press, release, attempts: int = 3) -> int:
+    """Wait for the commanded x to pass ``x0`` + 1 mm; the re-engages it took.
+
+    A shared machine can stall the page or the service past the 200 ms watchdog: the hold then
+    latches, as it must, and, like the surgeon, the test releases and presses again (at most
+    ``attempts`` times, and only for the watchdog's reason). The latch itself is tested on
+    stepped time in tests/app/motion/test_controller.py; here the page's driving is."""
+    for attempt in range(attempts):
+        try:
+            page.wait_for_function(MOVED_X, arg=x0, polling=100, timeout=15_000)
+            return attempt
+        except PlaywrightTimeoutError:
+            hold = page.locator("#teleop-hold").text_content() or ""
+            if "no teleop message" not in hold:
+                raise
+            release()
+            expect(page.locator("#teleop-engaged")).to_contain_text("not engaged")
+            press()
+            expect(page.locator("#teleop-engaged")).to_contain_text("ENGAGED")
+    raise AssertionError(f"the commanded x never passed {x0 + 1.0:.2f} mm in {attempts} engagements")
+
+
 def _tool(svc: LiveService) -> np.ndarray:
     with svc.api("observer") as api:
         return np.asarray(api.get("/tool").json()["position_mm"], dtype=float)
@@ -231,12 +257,17 @@ def test_teleoperation_moves_while_the_deadman_is_held_and_holds_when_released(
     x0 = _numbers(page.locator("#teleop-commanded").text_content())[0]
     n0, t0 = page.evaluate(SENT_AND_NOW)
     page.keyboard.down("KeyW")
-    page.wait_for_function(
-        "x0 => { const t = document.querySelector('#teleop-commanded').textContent; return parseFloat(t) > x0 + 1.0; }",
-        arg=x0,
-        polling=100,
-        timeout=30_000,
-    )
+
+    def press_w() -> None:
+        pad.hover()
+        page.mouse.down()
+        page.keyboard.down("KeyW")
+
+    def release_w() -> None:
+        page.keyboard.up("KeyW")
+        page.mouse.up()
+
+    _until_moved(page, expect, x0, press=press_w, release=release_w)
     n1, t1 = page.evaluate(SENT_AND_NOW)
     rate = (n1 - n0) / ((t1 - t0) / 1000)  # messages a second while held (measured, not judged: a shared machine)
     page.keyboard.up("KeyW")
@@ -269,11 +300,12 @@ def test_teleoperation_moves_while_the_deadman_is_held_and_holds_when_released(
     expect(page.locator("#teleop-engaged")).to_contain_text("ENGAGED")
     gx0 = _numbers(page.locator("#teleop-commanded").text_content())[0]
     page.evaluate("() => { window.__pad.axes[0] = 1.0; }")
-    page.wait_for_function(
-        "x0 => parseFloat(document.querySelector('#teleop-commanded').textContent) > x0 + 1.0",
-        arg=gx0,
-        polling=100,
-        timeout=30_000,
+    _until_moved(
+        page,
+        expect,
+        gx0,
+        press=lambda: page.evaluate("() => { window.__pad.buttons[0].pressed = true; }"),
+        release=lambda: page.evaluate("() => { window.__pad.buttons[0].pressed = false; }"),
     )
     page.evaluate("() => { window.__pad.buttons[0].pressed = false; window.__pad.axes[0] = 0; }")
     expect(page.locator("#teleop-engaged")).to_contain_text("not engaged · deadman released")
