@@ -19,13 +19,13 @@ from __future__ import annotations
 import functools
 import threading
 import time
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 
+from app.history import History
 from calib_core.errors import InputError
 from calib_core.robot import HybridRobot
 from calib_core.se3 import Array
@@ -161,7 +161,8 @@ class SimulatedRobot:
         self.home = (self._q.copy(), self._p.copy())
         self._backlash = joint_backlash(self._q, self._p, self.arm_errors)
         self._out = (self._q.copy(), self._p.copy())
-        self._history: deque = deque([(clock(), *self._out)], maxlen=HISTORY_STEPS)
+        self._history = History(maxlen=HISTORY_STEPS)  # the outputs by time (the camera's latency)
+        self._history.append(clock(), *self._out)
         self._target: tuple[Array, Array] | None = None
         self._lock = threading.Lock()
         self.joint_speed_rad_s = 1.2
@@ -179,18 +180,8 @@ class SimulatedRobot:
 
     def outputs_at(self, t: float) -> tuple[Array, Array]:
         """The outputs at time ``t`` of ``clock``: linear between steps, the oldest kept before them."""
-        with self._lock:
-            later = None  # the entry after the one looked at
-            for entry in reversed(self._history):  # newest first: the latency is a step or two back
-                if entry[0] <= t:
-                    if later is None:
-                        return entry[1].copy(), entry[2].copy()
-                    (t0, q0, p0), (t1, q1, p1) = entry, later
-                    f = (t - t0) / (t1 - t0) if t1 > t0 else 1.0
-                    return q0 + f * (q1 - q0), p0 + f * (p1 - p0)
-                later = entry
-            oldest = self._history[0]
-            return oldest[1].copy(), oldest[2].copy()
+        q, p = self._history.at(t)
+        return q.copy(), p.copy()
 
     def check_target(self, q_serial: Array, q_parallel: Array) -> None:
         """Raise :class:`InputError` for joint values off the limits or the stroke."""
@@ -235,7 +226,7 @@ class SimulatedRobot:
                     f = dt / remaining
                     self._q, self._p = self._q + f * dq, self._p + f * dp
                 self._out = (self._backlash[0].update(self._q), self._backlash[1].update(self._p))
-            self._history.append((self.clock(), *self._out))  # standing still too: no blend across a start
+            self._history.append(self.clock(), *self._out)  # standing still too: no blend across a start
 
     def true_platform_pose(self) -> Array:
         """``T_camera_platform`` (4, 4) of the true robot at the outputs (mm)."""

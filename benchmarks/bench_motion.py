@@ -36,7 +36,7 @@ from app.supervisor.regions import Box, Capsule, Sphere, icosphere
 from calib_core import se3
 from calib_core.formats import default_robot
 from calib_core.inverse_kinematics import place_triglide, solve_ik
-from calib_core.simulate import TABLE1_IDENTIFIED_XI_A, TABLE1_IDENTIFIED_XI_B
+from calib_core.simulate import TABLE1_IDENTIFIED_XI_A, TABLE1_IDENTIFIED_XI_B, perturbed_arm
 
 CFG = ConstraintConfig()  # d_safe 10 mm, η 5 /s, 50 mm/s: dampers reach 20 mm
 DT = 0.002  # a 500 Hz control tick
@@ -117,20 +117,15 @@ def section_filter(counts: list[int], m: int, rng: np.random.Generator) -> list[
     return rows
 
 
-def perturbed(arm, seed: int):
-    rng = np.random.default_rng(seed)
-    joints = []
-    for j in arm.joints:
-        axis = se3.exp_so3(rng.normal(0, 0.01, 3)) @ j.axis
-        joints.append(dataclasses.replace(j, axis=axis / np.linalg.norm(axis), point=j.point + rng.normal(0, 1, 3)))
-    home = arm.home @ se3.exp_se3(np.concatenate([rng.normal(0, 1, 3), rng.normal(0, 0.01, 3)]))
-    return dataclasses.replace(arm, joints=tuple(joints), home=home)
+def identified_like(arm):
+    """The tests' identified-like arm: axes tilted 0.6°, joint points and the flange 1 mm off."""
+    return perturbed_arm(arm, np.random.default_rng(7), joint_offset_deg=0.0, link_mm=1.0, axis_tilt_deg=0.6)
 
 
 def section_ik(m: int, rng: np.random.Generator) -> dict:
     robot = default_robot()
     out = {}
-    for name, arm in (("nominal", robot.serial), ("identified-like", perturbed(robot.serial, 7))):
+    for name, arm in (("nominal", robot.serial), ("identified-like", identified_like(robot.serial))):
         lim = arm.limits
         times = []
         for _ in range(m):

@@ -70,6 +70,7 @@ class _Placement:
     p1: Array
     lam: Array  # (K,) joint-path parameter
     arc: Array  # (K,) model tool arc length along it, mm
+    x: Array  # (3,) the model tool where the last step left it (camera frame, mm)
     s: float = 0.0
 
 
@@ -364,7 +365,7 @@ class MotionController:
             q0[None] + lam[:, None] * (q1 - q0)[None], p0[None] + lam[:, None] * (p1 - p0)[None], cal.T_a, cal.T_b
         )
         arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(tools, axis=0), axis=1))])
-        self._placement = _Placement(q0, p0, q1, p1, lam, arc)
+        self._placement = _Placement(q0, p0, q1, p1, lam, arc, tools[0])
         self._servo, self._q_hold, self._x_cmd = servo, q1, None
         task.phase = "placing"
 
@@ -532,17 +533,13 @@ class MotionController:
             task.phase = "approaching"
             return
         s_new = min(pl.s + speed * dt, float(pl.arc[-1]))
-        lam_old = float(np.interp(pl.s, pl.arc, pl.lam))
         lam = float(np.interp(s_new, pl.arc, pl.lam)) if pl.arc[-1] > 0 else 1.0
         if s_new >= pl.arc[-1]:
             lam = 1.0
         q = pl.q0 + lam * (pl.q1 - pl.q0)
         p = pl.p0 + lam * (pl.p1 - pl.p0)
         cal = self.sup.calibration
-        x_old = self.model.tool_in_camera(
-            pl.q0 + lam_old * (pl.q1 - pl.q0), pl.p0 + lam_old * (pl.p1 - pl.p0), cal.T_a, cal.T_b
-        )
-        x_new = self.model.tool_in_camera(q, p, cal.T_a, cal.T_b)
+        x_old, x_new = pl.x, self.model.tool_in_camera(q, p, cal.T_a, cal.T_b)
         m = self.measurement()
         here = x_old if m is None else m[0]
         f = self._filter(task=True).filter(here, (x_new - x_old) / dt, dt, speed_limit_mm_s=max(speed, 1e-6) * 1.5)
@@ -555,7 +552,7 @@ class MotionController:
         if not self.sup.command_motion(lambda: self.device.command(q, p), mode=Mode.ACTIVE, since=self._task_since):
             self._interrupted(task, self.sup.mode)
             return
-        pl.s = s_new if lam < 1.0 else float(pl.arc[-1])
+        pl.s, pl.x = (s_new if lam < 1.0 else float(pl.arc[-1])), x_new
 
     # ====================================================================== teleoperation
     def _read_hand(self, now: float) -> None:

@@ -14,12 +14,11 @@ joints the encoders read at its capture time (the camera's latency is not the se
 
 from __future__ import annotations
 
-import bisect
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
+from app.history import History
 from calib_core.compensation import platform_target
 from calib_core.errors import ReachError
 from calib_core.robot import HybridRobot
@@ -47,8 +46,7 @@ class ToolServo:
         self.bias = np.zeros(3)
         self.initialised = not closed_loop  # open loop: nothing to learn
         self.frames = 0
-        self._times: deque[float] = deque()
-        self._joints: deque[tuple[Array, Array]] = deque()
+        self._joints = History(max_age_s=HISTORY_S)  # the encoders by time
         self._last_capture = -np.inf
 
     # -------------------------------------------------------------------- observations
@@ -63,25 +61,13 @@ class ToolServo:
 
     def observe_joints(self, t: float, q_serial: Array, q_parallel: Array) -> None:
         """The encoders at ``t`` (call every tick, in time order)."""
-        self._times.append(float(t))
-        self._joints.append((np.asarray(q_serial, float).copy(), np.asarray(q_parallel, float).copy()))
-        while self._times and self._times[0] < t - HISTORY_S:
-            self._times.popleft()
-            self._joints.popleft()
+        self._joints.append(t, q_serial, q_parallel)
 
     def joints_at(self, t: float) -> tuple[Array, Array] | None:
         """The readings at ``t``, linear between the ticks around it (a frame's capture time
         falls between ticks: the reading before it would be up to a tick old, 0.04 mm at 2 mm/s);
         the newest after the last tick; None before the first kept."""
-        i = bisect.bisect_right(self._times, t) - 1
-        if i < 0:
-            return None
-        if i + 1 >= len(self._times):
-            return self._joints[i]
-        t0, t1 = self._times[i], self._times[i + 1]
-        f = (t - t0) / (t1 - t0) if t1 > t0 else 0.0
-        (q0, p0), (q1, p1) = self._joints[i], self._joints[i + 1]
-        return q0 + f * (q1 - q0), p0 + f * (p1 - p0)
+        return self._joints.at(t, before_first="none")
 
     def model_tool(self, q_serial: Array, q_parallel: Array) -> Array:
         """The tool (3,) the model puts at these joints, camera frame, mm."""

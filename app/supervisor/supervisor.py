@@ -23,13 +23,13 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 
 import numpy as np
 
+from app.history import History
 from calib_core.robot import HybridRobot
 
 from .audit import AuditLog
@@ -204,7 +204,7 @@ class Supervisor:
         self._joints: tuple[np.ndarray, np.ndarray] | None = None  # q_serial, q_parallel
         # (time, q_serial, q_parallel) of the recent readings: a pose is judged against the joints
         # of its capture time, not of now (a moving arm is a frame plus the latency further on).
-        self._joint_history: deque[tuple[float, np.ndarray, np.ndarray]] = deque(maxlen=JOINT_HISTORY)
+        self._joint_history = History(maxlen=JOINT_HISTORY)
         self._handles: tuple[bool, float] | None = None  # engaged, last heartbeat time
         self._calibration: CalibrationInForce | None = None
         self._camera_regions: list[Region] = list(regions or [])
@@ -249,24 +249,12 @@ class Supervisor:
         """The encoders' reading (at ``timestamp``, clock; default now)."""
         q, p = np.asarray(q_serial, dtype=float), np.asarray(q_parallel, dtype=float)
         self._joints = (q, p)
-        self._joint_history.append((self.clock() if timestamp is None else float(timestamp), q, p))
+        self._joint_history.append(self.clock() if timestamp is None else timestamp, q, p)
 
     def _joints_at(self, t: float) -> tuple[np.ndarray, np.ndarray] | None:
         """The joints at ``t``: linear between the readings around it, the newest after the last,
         the oldest kept before the first (a pose older than the history: judged as before)."""
-        history = list(self._joint_history)
-        if not history:
-            return self._joints
-        later = None
-        for entry in reversed(history):
-            if entry[0] <= t:
-                if later is None:
-                    return entry[1], entry[2]
-                (t0, q0, p0), (t1, q1, p1) = entry, later
-                f = (t - t0) / (t1 - t0) if t1 > t0 else 0.0
-                return q0 + f * (q1 - q0), p0 + f * (p1 - p0)
-            later = entry
-        return history[0][1], history[0][2]
+        return self._joint_history.at(t) or self._joints
 
     def observe_handles(self, engaged: bool, timestamp: float | None = None) -> None:
         """A heartbeat of the surgeon's handles (engaged or not)."""
@@ -608,18 +596,7 @@ class Supervisor:
         """Record something the robot did that is not a mode event (a task started, paused,
         aborted, done) in the audit log, accepted and mode unchanged, with the last guards."""
         with self._lock:
-            mode = self._mode
-            self.audit.append(
-                time=datetime.fromtimestamp(self.wall_clock(), UTC).isoformat(),
-                clock=self.clock(),
-                actor=actor,
-                event=event_label,
-                **{"from": mode.value, "to": mode.value},
-                accepted=True,
-                reason=reason,
-                guards=self._last_guards,
-            )
-            return Outcome(True, mode, mode, reason, self._last_guards)
+            return self._log_unchanged(event_label, actor, reason, self._last_guards, accepted=True)
 
     def _log_only(self, event_label: str, actor: str, why: str) -> Outcome:
         """Log a request that is not an event of the table (unknown target, ``fault``) as refused."""
@@ -629,6 +606,10 @@ class Supervisor:
 
     def _refuse(self, event_label: str, actor: str, why: str, guards: dict) -> Outcome:
         """Append a refused event (lock held); the mode does not change."""
+        return self._log_unchanged(event_label, actor, why, guards, accepted=False)
+
+    def _log_unchanged(self, event_label: str, actor: str, why: str, guards: dict, *, accepted: bool) -> Outcome:
+        """Append an entry that leaves the mode as it is (lock held): a refusal or a note."""
         mode = self._mode
         self.audit.append(
             time=datetime.fromtimestamp(self.wall_clock(), UTC).isoformat(),
@@ -636,11 +617,11 @@ class Supervisor:
             actor=actor,
             event=event_label,
             **{"from": mode.value, "to": mode.value},
-            accepted=False,
+            accepted=accepted,
             reason=why,
             guards=guards,
         )
-        return Outcome(False, mode, mode, why, guards)
+        return Outcome(accepted, mode, mode, why, guards)
 
     # ------------------------------------------------------------------------------- tick
     def tick(self) -> list[Outcome]:

@@ -11,8 +11,6 @@ isolated away from singularities: the draw keeps 0.15 rad from the elbow's stret
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -22,7 +20,7 @@ from calib_core import se3
 from calib_core.errors import ApproachError, InputError, JointLimitError, OutOfReachError, ReachError
 from calib_core.formats import default_robot
 from calib_core.inverse_kinematics import ik_branches, place_triglide, resample_path, solve_ik
-from calib_core.simulate import TABLE1_IDENTIFIED_XI_A, TABLE1_IDENTIFIED_XI_B
+from calib_core.simulate import TABLE1_IDENTIFIED_XI_A, TABLE1_IDENTIFIED_XI_B, perturbed_arm
 
 ROBOT = default_robot()
 ARM = ROBOT.serial
@@ -30,17 +28,10 @@ T_A = se3.exp_se3(TABLE1_IDENTIFIED_XI_A)
 T_B = se3.exp_se3(TABLE1_IDENTIFIED_XI_B)
 
 
-def _perturbed(arm, seed: int):
-    rng = np.random.default_rng(seed)
-    joints = []
-    for j in arm.joints:
-        axis = se3.exp_so3(rng.normal(0, 0.01, 3)) @ j.axis
-        joints.append(dataclasses.replace(j, axis=axis / np.linalg.norm(axis), point=j.point + rng.normal(0, 1, 3)))
-    home = arm.home @ se3.exp_se3(np.concatenate([rng.normal(0, 1, 3), rng.normal(0, 0.01, 3)]))
-    return dataclasses.replace(arm, joints=tuple(joints), home=home)
-
-
-ARMS = {"nominal": ARM, "identified": _perturbed(ARM, 7)}
+# An identified-like arm: axes tilted 0.6°, joint points and the flange 1 mm off (the closed-form
+# seeds then miss by mm and the POE refinement does the rest).
+IDENTIFIED = perturbed_arm(ARM, np.random.default_rng(7), joint_offset_deg=0.0, link_mm=1.0, axis_tilt_deg=0.6)
+ARMS = {"nominal": ARM, "identified": IDENTIFIED}
 LIM = ARM.limits
 
 

@@ -111,6 +111,13 @@ class Service:
             assert r.status_code == 201, r.text
         return sid
 
+    def calibrate(self) -> Service:
+        """A calibration in force, solved from the simulator's poses (``active`` and tasks need one)."""
+        sid = self.new_session(simulated_poses(12))
+        assert self.post(f"/calibrations/{sid}/solve", role="technician").status_code == 200
+        assert self.post(f"/calibrations/{sid}/activate", role="technician").status_code == 200
+        return self
+
     def operations(self) -> list[tuple[str, str]]:
         """Every (METHOD, path template) of the API, from the app's own OpenAPI document."""
         paths = self.app.openapi()["paths"]

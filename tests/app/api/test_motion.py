@@ -9,13 +9,25 @@ in standby without regions (the ``restore`` fixture); the calibration in force s
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
 
-from .service_support import API, simulated_poses
+from .service_support import API, Service, running_service
 
 pytestmark = pytest.mark.usefixtures("restore")
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory) -> Iterator[Service]:
+    """The module's service, its stepped clock never faster than real time: the teleop watchdog's
+    200 ms of the service's time stay 200 real ms for this client, which sends in real time (at the
+    suite's default 4× speed-up they were 50 real ms, a race a loaded machine could lose). Still a
+    real-time race in principle; the watchdog itself is tested on stepped time in
+    tests/app/motion/test_controller.py."""
+    with running_service(tmp_path_factory.mktemp("motion"), stepped_speedup=1.0) as svc:
+        yield svc
 
 
 def _tool(service) -> np.ndarray:
@@ -46,11 +58,8 @@ def test_a_task_needs_a_calibration_in_force(service):
 
 @pytest.fixture(scope="module")
 def calibrated(service):
-    """A calibration in force, solved from the simulator's poses (``active`` and tasks need one)."""
-    sid = service.new_session(simulated_poses(12))
-    assert service.post(f"/calibrations/{sid}/solve", role="technician").status_code == 200
-    assert service.post(f"/calibrations/{sid}/activate", role="technician").status_code == 200
-    return service
+    """A calibration in force (``active`` and tasks need one)."""
+    return service.calibrate()
 
 
 def test_planning_refuses_what_cannot_be_run_with_the_reason(calibrated):

@@ -24,7 +24,7 @@ from app.supervisor import Supervisor
 from calib_core.anatomy.paired import transform_points
 from calib_core.anatomy.phantom import default_T_camera_model
 
-from .service_support import running_service, simulated_poses
+from .service_support import running_service
 
 pytestmark = pytest.mark.usefixtures("restore")
 
@@ -280,10 +280,7 @@ def test_accept_reject_supersede_audit_and_roles(service):
 @pytest.fixture(scope="module")
 def calibrated(service):
     """A calibration in force (``active`` needs one)."""
-    sid = service.new_session(simulated_poses(12))
-    assert service.post(f"/calibrations/{sid}/solve", role="technician").status_code == 200
-    assert service.post(f"/calibrations/{sid}/activate", role="technician").status_code == 200
-    return service
+    return service.calibrate()
 
 
 def _allowed(service) -> list[str]:
