@@ -9,7 +9,7 @@ STAMP  := $(VENV)/.installed
 CHROMIUM := /usr/bin/chromium
 BROWSER  := $(if $(HYBRIDCAL_CHROMIUM),,$(CHROMIUM))
 
-.PHONY: run demo test explore lint format bench bench-vision bench-supervisor bench-service clean
+.PHONY: run demo test test-postgres explore lint format bench bench-vision bench-supervisor bench-service clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -51,6 +51,11 @@ $(CHROMIUM):
 # OpenBLAS's spinning threads made a numpy-heavy test 4x slower.
 test: $(STAMP) $(BROWSER)
 	OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(BIN)/python -m pytest -n 2 --dist loadgroup --durations=15
+
+# `make test` with the PostgreSQL cases too (tests/db_backends.py): a throw-away cluster on a Unix
+# socket for the run (.ci/postgres; Debian's PostgreSQL installed when missing), removed after it.
+test-postgres: $(STAMP)
+	HYBRIDCAL_REQUIRE_POSTGRES=1 bash .ci/postgres run $(MAKE) test
 
 # Property tests with new random examples (the suite itself draws the same ones on every run).
 explore: $(STAMP)

@@ -18,6 +18,8 @@ from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
 MIGRATIONS = Path(__file__).resolve().parent.parent / "migrations"
+# The key of the PostgreSQL advisory lock that serialises migrations (any constant: "hybr").
+MIGRATION_LOCK_KEY = 0x68796272
 
 
 def _sqlite_pragmas(dbapi_connection, _record) -> None:
@@ -52,6 +54,12 @@ class Database:
     def migrate(self) -> None:
         """Upgrade the schema to the newest revision (creates the tables on a new database)."""
         with self.engine.begin() as conn:
+            if conn.dialect.name == "postgresql":
+                # Two processes migrating a new database at once both saw no tables and both created
+                # them: the second failed on the first's (concurrent DDL is not serialised). The
+                # lock is the transaction's: the next one migrates after this one committed, from
+                # the revision it left.
+                conn.exec_driver_sql(f"SELECT pg_advisory_xact_lock({MIGRATION_LOCK_KEY})")
             cfg = alembic_config(self.url)
             cfg.attributes["connection"] = conn
             command.upgrade(cfg, "head")
@@ -77,8 +85,8 @@ def open_database(url: str) -> Database:
     """Open ``url`` (creating the SQLite file's folder), migrate it, and return it.
 
     Two processes opening a new SQLite file at once (``hybridcal token create`` ×4) would both
-    create the tables; an exclusive lock on a file beside the database serialises the migration.
-    (PostgreSQL's own DDL transactions do that for a server database.)"""
+    create the tables; an exclusive lock on a file beside the database serialises the migration
+    (on PostgreSQL an advisory lock does: :meth:`Database.migrate`)."""
     db = Database(url)
     if url.startswith("sqlite:///"):
         path = Path(url.removeprefix("sqlite:///"))

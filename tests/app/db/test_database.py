@@ -1,4 +1,7 @@
-"""Persistence: the migrated schema is the models' schema, SQLite is durable, tokens are hashed."""
+"""Persistence: the migrated schema is the models' schema, SQLite is durable, tokens are hashed.
+
+The tests taking ``db_url`` (one migrated database per module and backend: tests/conftest.py) or
+``backend`` run on SQLite and on PostgreSQL (tests/db_backends.py)."""
 
 from __future__ import annotations
 
@@ -10,10 +13,11 @@ from sqlalchemy import inspect, select
 
 from app.auth import authenticate, create_token, token_hash
 from app.db import ApiToken, Base, open_database
+from tests.db_backends import database
 
 
-def test_the_migrations_create_exactly_the_models_schema(tmp_path):
-    db = open_database(f"sqlite:///{tmp_path / 'a.sqlite3'}")
+def test_the_migrations_create_exactly_the_models_schema(db_url):
+    db = open_database(db_url)
     with db.engine.connect() as conn:
         diff = compare_metadata(MigrationContext.configure(conn), Base.metadata)
     assert diff == [], diff
@@ -21,12 +25,11 @@ def test_the_migrations_create_exactly_the_models_schema(tmp_path):
     assert set(Base.metadata.tables) <= names and "alembic_version" in names
 
 
-def test_migrating_twice_changes_nothing_and_keeps_the_data(tmp_path):
-    url = f"sqlite:///{tmp_path / 'b.sqlite3'}"
-    db = open_database(url)
+def test_migrating_twice_changes_nothing_and_keeps_the_data(db_url):
+    db = open_database(db_url)
     token = create_token(db, "surgeon", "dr. a")
     db.close()
-    db = open_database(url)  # a restart migrates again
+    db = open_database(db_url)  # a restart migrates again
     p = authenticate(db, token)
     assert p is not None and p.role == "surgeon" and p.label == "dr. a"
 
@@ -53,27 +56,31 @@ def test_tokens_are_stored_only_as_their_hash(tmp_path):
     assert con.execute("select count(*) from api_tokens where token_hash = ?", (token_hash(token),)).fetchone() == (1,)
 
 
-def test_a_wrong_revoked_or_oversized_token_is_not_authenticated(tmp_path):
-    db = open_database(f"sqlite:///{tmp_path / 'e.sqlite3'}")
+def _revoke(db, token: str) -> None:
+    with db.session() as s:
+        s.scalars(select(ApiToken).where(ApiToken.token_hash == token_hash(token))).one().revoked = True
+
+
+def test_a_wrong_revoked_or_oversized_token_is_not_authenticated(db_url):
+    db = open_database(db_url)
     token = create_token(db, "observer")
+    assert authenticate(db, token).role == "observer"
     assert authenticate(db, token + "x") is None
     assert authenticate(db, "") is None
     assert authenticate(db, "a" * 10_000) is None
-    with db.session() as s:
-        s.scalars(select(ApiToken)).one().revoked = True
+    _revoke(db, token)
     assert authenticate(db, token) is None
 
 
-def test_the_token_cache_answers_from_memory_and_forgets_a_revoked_token_after_its_ttl(tmp_path):
+def test_the_token_cache_answers_from_memory_and_forgets_a_revoked_token_after_its_ttl(db_url):
     from app.auth import TokenCache
 
-    db = open_database(f"sqlite:///{tmp_path / 'f.sqlite3'}")
+    db = open_database(db_url)
     token = create_token(db, "technician")
     now = [100.0]  # the cache's clock, stepped by the test (a busy machine cannot age it early)
     cache = TokenCache(db, ttl_s=0.2, clock=lambda: now[0])
     assert cache.authenticate(token).role == "technician"
-    with db.session() as s:
-        s.scalars(select(ApiToken)).one().revoked = True
+    _revoke(db, token)
     now[0] += 0.19
     assert cache.authenticate(token) is not None  # still cached: revocation takes up to ttl_s
     now[0] += 0.02
@@ -81,16 +88,16 @@ def test_the_token_cache_answers_from_memory_and_forgets_a_revoked_token_after_i
     assert cache.authenticate("hc_" + "x" * 40) is None and len(cache._hits) == 0  # misses are not cached
 
 
-def test_four_processes_opening_a_new_database_at_once_all_succeed(tmp_path):
-    """``hybridcal token create`` for four roles at once on a new data folder: one migrates, the
-    others wait for it (without the lock two of them created the same tables)."""
+def test_four_processes_opening_a_new_database_at_once_all_succeed(backend, tmp_path):
+    """``hybridcal token create`` for four roles at once on a new data folder (or a new server
+    database): one migrates, the others wait for it (without the lock two of them created the
+    same tables)."""
     import subprocess
     import sys
 
     code = "import sys; from app.db import open_database; open_database(sys.argv[1])"
-    url = f"sqlite:///{tmp_path / 'g.sqlite3'}"
-    for _ in range(3):
-        procs = [subprocess.Popen([sys.executable, "-c", code, url], stderr=subprocess.PIPE) for _ in range(4)]
-        errors = [p.communicate(timeout=60)[1].decode() for p in procs]
-        assert all(p.returncode == 0 for p in procs), errors
-        url = url.replace(".sqlite3", "x.sqlite3")
+    for i in range(3):
+        with database(backend, tmp_path, f"g{i}") as url:
+            procs = [subprocess.Popen([sys.executable, "-c", code, url], stderr=subprocess.PIPE) for _ in range(4)]
+            errors = [p.communicate(timeout=60)[1].decode() for p in procs]
+            assert all(p.returncode == 0 for p in procs), errors
