@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+
+from tests.db_backends import postgres_database
 
 from .process_support import Server
 
@@ -26,3 +29,15 @@ def servers(request, tmp_path_factory):
 
     request.addfinalizer(finalize)
     return start
+
+
+@pytest.fixture(scope="module")
+def database_url(backend) -> Iterator[str | None]:
+    """The ``--database-url`` of a module's servers on ``backend``: None for SQLite (the data
+    folder's file, as an operator runs it), else a fresh, empty PostgreSQL database (the first
+    server migrates it)."""
+    if backend == "sqlite":
+        yield None
+    else:
+        with postgres_database("process") as url:
+            yield url

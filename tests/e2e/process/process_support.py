@@ -44,9 +44,11 @@ def run_cli(args: list[str], *, timeout: float = 120.0) -> subprocess.CompletedP
     return subprocess.run([*HYBRIDCAL, *args], env=ENV, capture_output=True, text=True, timeout=timeout, check=False)
 
 
-def create_token(data_dir: Path, role: str) -> str:
-    """``hybridcal token create --role ROLE --data-dir D``: the token it prints on stdout."""
-    proc = run_cli(["token", "create", "--role", role, "--label", f"{role}-test", "--data-dir", str(data_dir)])
+def create_token(data_dir: Path, role: str, database_url: str | None = None) -> str:
+    """``hybridcal token create --role ROLE --data-dir D [--database-url URL]``: the token it prints
+    on stdout."""
+    db = ["--database-url", database_url] if database_url else []
+    proc = run_cli(["token", "create", "--role", role, "--label", f"{role}-test", "--data-dir", str(data_dir), *db])
     assert proc.returncode == 0, proc.stderr
     token = proc.stdout.strip()
     assert token and "\n" not in token, proc.stdout
@@ -68,9 +70,12 @@ class Server:
         viewer_port: int | None = None,
         log: Path,
         env: dict[str, str] | None = None,
+        database_url: str | None = None,
     ):
-        """``env``: variables added to the server's environment (e.g. ``HYBRIDCAL_CLOCK=stepped``)."""
+        """``env``: variables added to the server's environment (e.g. ``HYBRIDCAL_CLOCK=stepped``);
+        ``database_url``: ``--database-url`` (e.g. PostgreSQL), else the data folder's SQLite file."""
         self.data_dir = Path(data_dir)
+        self.database_url = database_url
         self.env = {**ENV, **(env or {})}
         self.port = port if port is not None else free_port()
         self.viewer_port = viewer_port if viewer_port is not None else free_port()
@@ -88,6 +93,8 @@ class Server:
     def start(self) -> Server:
         args = ["serve", "--sim", "--port", str(self.port), "--viewer-port", str(self.viewer_port)]
         args += ["--data-dir", str(self.data_dir)]
+        if self.database_url:
+            args += ["--database-url", self.database_url]
         self._log = open(self.log_path, "ab")
         self.proc = subprocess.Popen(
             [*HYBRIDCAL, *args], env=self.env, stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True

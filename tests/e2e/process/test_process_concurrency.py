@@ -15,6 +15,7 @@ import random
 import threading
 import time
 from collections import Counter
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 
 import httpx
@@ -55,12 +56,14 @@ def _client_thread(url, i, surgeon, observer, start, end, out, lock) -> None:
 
 
 @pytest.fixture(scope="module")
-def storm(servers, tmp_path_factory) -> dict:
+def storm(servers, database_url, tmp_path_factory) -> Iterator[dict]:
+    """The storm, on each backend (``database_url``: SQLite, then PostgreSQL)."""
     data = tmp_path_factory.mktemp("storm-data")
-    srv = servers(data).wait_ready()
+    srv = servers(data, database_url=database_url).wait_ready()
     roles = ("technician", "surgeon", "observer")
     with ThreadPoolExecutor(len(roles)) as pool:
-        tech, surgeon, observer = (auth(t) for t in pool.map(lambda role: create_token(data, role), roles))
+        tokens = pool.map(lambda role: create_token(data, role, database_url), roles)
+        tech, surgeon, observer = (auth(t) for t in tokens)
     with httpx.Client(base_url=srv.url, timeout=60.0) as c:
         sid = c.post("/api/v1/calibrations", headers=tech).json()["id"]
         sim = simulate(default_robot(), default_robot_description(), SimulationConfig(n_poses=30))
@@ -96,7 +99,7 @@ def storm(servers, tmp_path_factory) -> dict:
             again, _ = audit_entries(c, tech)
             if len(again) == len(entries):
                 break
-    return {
+    yield {
         "out": out,
         "resets": resets,
         "acks": acks,
@@ -105,6 +108,7 @@ def storm(servers, tmp_path_factory) -> dict:
         "mode": mode,
         "threads_done": not any(t.is_alive() for t in threads),
     }
+    srv.kill_group()  # not running on while the next backend's storm does
 
 
 def test_every_request_was_answered(storm):

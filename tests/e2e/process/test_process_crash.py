@@ -19,6 +19,7 @@ import itertools
 import json
 import threading
 import time
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 
 import httpx
@@ -75,14 +76,16 @@ def _stream(url: str, headers: dict, sid: str, todo, lock: threading.Lock, rec: 
 
 
 @pytest.fixture(scope="module")
-def crash(servers, tmp_path_factory) -> dict:
+def crash(servers, database_url, tmp_path_factory) -> Iterator[dict]:
+    """The scenario, on each backend (``database_url``: SQLite, then PostgreSQL)."""
     data = tmp_path_factory.mktemp("crash-data")
     poses = simulate(
         default_robot(), default_robot_description(), SimulationConfig(n_poses=N_CAL + N_STREAM)
     ).measurements["poses"]
-    srv = servers(data).wait_ready()
+    srv = servers(data, database_url=database_url).wait_ready()
     with ThreadPoolExecutor(2) as pool:
-        tech_token, surgeon_token = pool.map(lambda role: create_token(data, role), ("technician", "surgeon"))
+        tokens = pool.map(lambda role: create_token(data, role, database_url), ("technician", "surgeon"))
+        tech_token, surgeon_token = tokens
     tech, surgeon = auth(tech_token), auth(surgeon_token)
     rec: dict = {"acknowledged": [], "unacknowledged": [], "transport_errors": [], "other": [], "server": srv}
 
@@ -121,14 +124,14 @@ def crash(servers, tmp_path_factory) -> dict:
         rec["group_gone"] = srv.wait_group_gone(15.0)
 
     # Restart on the same ports first, as an operator would; new ones if that is refused.
-    again = servers(data, port=srv.port, viewer_port=srv.viewer_port)
+    again = servers(data, port=srv.port, viewer_port=srv.viewer_port, database_url=database_url)
     try:
         again.wait_ready()
         rec["same_port_restart"] = (True, "")
     except RuntimeError as exc:
         rec["same_port_restart"] = (False, str(exc).strip().splitlines()[-1])
         again.kill_group()
-        again = servers(data).wait_ready()
+        again = servers(data, database_url=database_url).wait_ready()
     rec["restarted"] = again
 
     with httpx.Client(base_url=again.url, timeout=60.0) as c:
@@ -139,7 +142,8 @@ def crash(servers, tmp_path_factory) -> dict:
         rec["mode_after"] = c.get("/api/v1/mode", headers=tech).json()
         rec["robot_after"] = c.get("/api/v1/robot", headers=tech).json()
         rec["active_again"] = _request_active(c, surgeon)
-    return rec
+    yield rec
+    again.kill_group()  # not running on while the next backend's scenario does
 
 
 # --------------------------------------------------------------------------------- the crash itself
