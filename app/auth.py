@@ -17,9 +17,16 @@ from dataclasses import dataclass
 
 from sqlalchemy import select
 
+from calib_core.errors import InputError
+
 from .db import ApiToken, Database
+from .db.models import storable_text
 
 ROLES = ("observer", "technician", "surgeon", "admin")
+#: A token's label is how the audit log and the stored rows name who acted (``role:label``, in
+#: 64-character columns that PostgreSQL holds to their length): at most this long, so the longest
+#: role's actor fits.
+MAX_LABEL = 64 - len(max(ROLES, key=len)) - 1
 
 #: Which roles may do what. "read" covers every GET; the rest are the mutating actions.
 PERMISSIONS: dict[str, frozenset[str]] = {
@@ -62,6 +69,8 @@ def create_token(db: Database, role: str, label: str = "") -> str:
     """A new token for ``role``; only its hash is stored. Returns the token (show it once)."""
     if role not in ROLES:
         raise ValueError(f"unknown role {role!r}: choose one of {', '.join(ROLES)}")
+    if len(label) > MAX_LABEL or not storable_text(label):
+        raise InputError(f"a token's label is at most {MAX_LABEL} characters, without NUL: {label[:80]!r}")
     token = "hc_" + secrets.token_urlsafe(32)
     with db.session() as s:
         s.add(ApiToken(token_hash=token_hash(token), role=role, label=label))

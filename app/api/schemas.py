@@ -11,7 +11,9 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
+
+from app.db.models import storable_text
 
 MAX_POINTS = 2000  # chessboard corners per pose (a 6 × 9 board has 54)
 MAX_JOINTS = 12
@@ -145,7 +147,14 @@ class MeshParamsChecked(MeshParams):
         return self
 
 
-RegionName = Annotated[str, Field(min_length=1, max_length=128)]
+def _storable(text: str) -> str:
+    """A name for a text column: no NUL character (PostgreSQL's text cannot hold one)."""
+    if not storable_text(text):
+        raise ValueError("must not contain a NUL character")
+    return text
+
+
+RegionName = Annotated[str, Field(min_length=1, max_length=128), AfterValidator(_storable)]
 #: The frame of a region's params: the camera's, or the bone model's (CT), placed by the registration in force.
 RegionFrame = Literal["camera", "model"]
 

@@ -21,6 +21,16 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
+#: Ids and pose indices are INTEGER columns: 32-bit on PostgreSQL (64-bit on SQLite). An id from
+#: 2**31 on cannot exist, and asking PostgreSQL for one is an error ("integer out of range"), not
+#: a miss: the services answer it as unknown without asking.
+MAX_ID = 2**31
+
+
+def storable_text(value: str) -> bool:
+    """Whether ``value`` fits a text column: PostgreSQL's text holds no NUL character (SQLite's does)."""
+    return "\x00" not in value
+
 
 def utcnow() -> datetime:
     return datetime.now(UTC)

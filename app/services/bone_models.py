@@ -19,12 +19,12 @@ import numpy as np
 from sqlalchemy import select
 
 from app.db import BoneModelRow, Database
+from app.db.models import MAX_ID, storable_text
 from app.errors import NotFound
 from calib_core.anatomy import SurfaceIndex, load_mesh, mesh_from_arrays
 from calib_core.anatomy.mesh import MESH_SUFFIXES
 from calib_core.errors import InputError
 
-MAX_ID = 2**62  # SQLite integers are 64-bit: an id beyond cannot be stored, so it is simply unknown
 MAX_NAME = 255
 INDEX_CACHE = 4  # surface indices kept (a k-d tree per model, ~0.05 s to build for 50 000 triangles)
 
@@ -57,8 +57,8 @@ def read_mesh_bytes(data: bytes, filename: str):
     """A validated ``trimesh.Trimesh`` from a file's bytes; ``filename``'s extension says the format."""
     name = Path(filename).name
     suffix = Path(name).suffix.lower()
-    if not name or len(name) > MAX_NAME:
-        raise InputError(f"filename: give the file's name (1 to {MAX_NAME} characters), e.g. femur.stl")
+    if not name or len(name) > MAX_NAME or not storable_text(name):
+        raise InputError(f"filename: give the file's name (1 to {MAX_NAME} characters, no NUL), e.g. femur.stl")
     if suffix not in MESH_SUFFIXES:
         raise InputError(f"{name}: unsupported mesh format {suffix or '(no suffix)'}; use .stl, .ply or .obj")
     if not data:

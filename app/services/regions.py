@@ -12,13 +12,13 @@ from __future__ import annotations
 from sqlalchemy import func, select
 
 from app.db import Database, RegionRow
+from app.db.models import MAX_ID
 from app.errors import Conflict, NotFound
 from app.events import EventHub
 from app.supervisor import Supervisor
 from app.supervisor.regions import region_from_params
 
 MAX_REGIONS = 1000  # per robot: the supervisor checks every one each tick
-MAX_ID = 2**62  # SQLite integers are 64-bit: an id beyond cannot be stored, so it is simply unknown
 
 
 FRAMES = ("camera", "model")

@@ -27,7 +27,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import defer
 
 from app.db import Database, RegistrationRow
-from app.db.models import utcnow
+from app.db.models import MAX_ID, utcnow
 from app.errors import Conflict, NotFound
 from app.events import EventHub
 from app.supervisor import RegistrationInForce, Supervisor
@@ -39,7 +39,6 @@ from calib_core.errors import InputError
 
 from .bone_models import BoneModelService
 
-MAX_ID = 2**62
 STATES = ("proposed", "accepted", "superseded", "rejected")
 RESTORED = "system (restored on start)"
 

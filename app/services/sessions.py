@@ -23,7 +23,7 @@ from sqlalchemy.orm import Session
 from sqlalchemy.orm.attributes import flag_modified
 
 from app.db import Database, InForce, PoseRow, ResultRow, SessionRow
-from app.db.models import utcnow
+from app.db.models import MAX_ID, storable_text, utcnow
 from app.errors import Busy, Conflict, NotFound
 from calib_core import se3
 from calib_core.errors import HybridCalError, InputError
@@ -46,7 +46,6 @@ POSE_FIELDS = (
 )
 # What a pose listing without ``full`` carries: where the robot was (joints or flange pose), ``ordered``, ``images``.
 LIST_FIELDS = ("q_serial", "q_parallel", "T_base_flange", "ordered", "images")
-MAX_ID = 2**62  # SQLite integers are 64-bit: an index beyond cannot be stored, so it is simply unknown
 QUICK_ESTIMATE_POSES = 6  # from this many poses on, a quick solve beats the nominal values
 
 
@@ -108,7 +107,8 @@ class SessionService:
 
     @staticmethod
     def _session(s: Session, session_id: str) -> SessionRow:
-        row = s.get(SessionRow, session_id)
+        # An id PostgreSQL cannot even compare (a NUL in it) is no session's: unknown, not an error.
+        row = s.get(SessionRow, session_id) if storable_text(session_id) else None
         if row is None:
             raise NotFound(f"no calibration session {session_id!r}")
         return row

@@ -106,6 +106,41 @@ def test_ids_beyond_64_bits_are_a_4xx_not_a_500(service, sid, value):
         assert r.status_code in (404, 422), f"{method} {path}: {r.status_code} {r.text[:200]}"
 
 
+@pytest.mark.parametrize("value", [2**31, 2**40], ids=["2^31", "2^40"])
+def test_ids_beyond_32_bits_are_a_404_not_a_500(service, sid, value):
+    """Ids and pose indices are 32-bit INTEGER columns on PostgreSQL: an id from 2**31 on cannot
+    exist, and PostgreSQL refuses to compare one ("integer out of range": it was a 500 there)."""
+    for method, path in (
+        ("GET", f"/regions/{value}"),
+        ("DELETE", f"/regions/{value}"),
+        ("GET", f"/models/{value}"),
+        ("GET", f"/registrations/{value}"),
+        ("POST", f"/registrations/{value}/accept"),
+        ("GET", f"/calibrations/{sid}/poses/{value}"),
+        ("PATCH", f"/calibrations/{sid}/poses/{value}"),
+        ("DELETE", f"/calibrations/{sid}/poses/{value}"),
+    ):
+        body = {"excluded": True} if method == "PATCH" else None
+        r = service.client.request(method, API + path, headers=service.auth("admin"), json=body)
+        assert r.status_code == 404, f"{method} {path}: {r.status_code} {r.text[:200]}"
+
+
+def test_a_nul_character_in_a_name_or_an_id_is_a_4xx_not_a_500(service):
+    """PostgreSQL's text holds no NUL character (SQLite's does): a name with one is refused (422),
+    an id with one is no session's (404); both were 500s on PostgreSQL."""
+    sphere = {"name": "a\x00b", "kind": "sphere", "params": {"centre": [0, 0, -5000], "radius": 1}}
+    r = service.post("/regions", role="surgeon", json=sphere)
+    assert r.status_code == 422 and "NUL" in r.text, r.text
+    assert service.get("/regions").json() == []
+    r = service.get("/calibrations/a%00b")
+    assert r.status_code == 404, r.text
+    n_models = len(service.get("/models").json())
+    stl = service.get("/sim/patient.stl").content
+    r = service.post("/models", role="surgeon", params={"filename": "fe\x00mur.stl"}, content=stl)
+    assert r.status_code == 422 and "NUL" in r.text, r.text
+    assert len(service.get("/models").json()) == n_models
+
+
 def test_404_for_the_result_of_an_unsolved_session(service, sid):
     for r in (service.get(f"/calibrations/{sid}/result"), service.post(f"/calibrations/{sid}/activate")):
         assert r.status_code == 404 and "has not been solved" in r.json()["detail"]

@@ -34,6 +34,8 @@ from .test_errors import (  # noqa: F401
     test_404_for_an_unknown_pose_index,
     test_404_for_an_unknown_region,
     test_404_for_an_unknown_session,
+    test_a_nul_character_in_a_name_or_an_id_is_a_4xx_not_a_500,
+    test_ids_beyond_32_bits_are_a_404_not_a_500,
     test_ids_beyond_64_bits_are_a_4xx_not_a_500,
 )
 from .test_flange_poses import (  # noqa: F401

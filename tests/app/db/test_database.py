@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import sqlite3
 
+import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
 from sqlalchemy import inspect, select
@@ -101,3 +102,25 @@ def test_four_processes_opening_a_new_database_at_once_all_succeed(backend, tmp_
             procs = [subprocess.Popen([sys.executable, "-c", code, url], stderr=subprocess.PIPE) for _ in range(4)]
             errors = [p.communicate(timeout=60)[1].decode() for p in procs]
             assert all(p.returncode == 0 for p in procs), errors
+
+
+def test_a_token_label_is_refused_where_its_actor_would_not_fit_the_stored_columns(db_url):
+    """Who acted (``role:label``) is stored in 64-character columns, which PostgreSQL holds to their
+    length: a longer label made every write of its token a 500 there. The longest label allowed
+    fits beside the longest role; one more character (or a NUL) is refused with the reason."""
+    from app.auth import MAX_LABEL, ROLES, Principal
+    from app.db import SessionRow
+    from calib_core.errors import InputError
+
+    db = open_database(db_url)
+    role = max(ROLES, key=len)
+    for label in ("x" * (MAX_LABEL + 1), "a\x00b"):
+        with pytest.raises(InputError, match="label"):
+            create_token(db, role, label)
+    token = create_token(db, role, "y" * MAX_LABEL)
+    actor = authenticate(db, token).actor
+    assert actor == Principal(0, role, "y" * MAX_LABEL).actor and len(actor) == 64
+    with db.session() as s:
+        s.add(SessionRow(id="label-test", robot_id="or-1", created_by=actor, robot={}))
+    with db.session() as s:
+        assert s.get(SessionRow, "label-test").created_by == actor
