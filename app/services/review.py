@@ -87,8 +87,9 @@ def activate_latest(sessions: SessionService, runtime: Runtime, session_id: str,
     refusals = [c["refusal"] for c in checks if c["blocking"] and not c["passed"]]
     if refusals:
         raise Conflict(refusals[0])
-    activated_at = sessions.record_activation(result_id, actor)
-    out = runtime.activate(result, activated_at=activated_at, result_id=result_id, actor=actor)
+    with sessions.activation_lock:  # the supervisor takes them in the order they are stored
+        activated_at = sessions.record_activation(result_id, actor)
+        out = runtime.activate(result, activated_at=activated_at, result_id=result_id, actor=actor)
     return {
         "result_id": result_id,
         "activated_at": activated_at.isoformat(),

@@ -18,6 +18,7 @@ from typing import NamedTuple
 
 import numpy as np
 from sqlalchemy import case, func, select
+from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 from sqlalchemy.orm.attributes import flag_modified
@@ -88,6 +89,9 @@ class SessionService:
         self.db, self.robot_id, self.default_robot = db, robot_id, default_robot
         self._quick: dict[str, tuple[str, Estimate]] = {}  # session -> (hash of its used poses, estimate)
         self._quick_lock = threading.Lock()
+        # Held from storing an activation to its supervisor's taking it (review.activate_latest):
+        # two at once are then in force in the order they are stored.
+        self.activation_lock = threading.Lock()
 
     # --------------------------------------------------------------------------- sessions
     def create(self, actor: str, *, robot: dict | None, nominal: dict | None) -> dict:
@@ -310,16 +314,25 @@ class SessionService:
             return row.id, row.result
 
     def record_activation(self, result_id: int, actor: str) -> datetime:
-        """Make ``result_id`` the robot's calibration in force (on disk); returns when."""
+        """Make ``result_id`` the robot's calibration in force (on disk); returns when.
+
+        One statement, an upsert: a read, then an insert or an update, let two first activations
+        at once both insert, and the second was a 500 (a unique violation on PostgreSQL, on SQLite
+        too, or a stale snapshot there)."""
+        now = utcnow()
+        upsert = {"postgresql": postgresql.insert, "sqlite": sqlite.insert}.get(self.db.engine.dialect.name)
         with self.db.session() as s:
-            row = s.get(InForce, self.robot_id)
-            if row is None:
-                row = InForce(robot_id=self.robot_id, result_id=result_id, activated_by=actor)
-                s.add(row)
-            else:
-                row.result_id, row.activated_by, row.activated_at = result_id, actor, utcnow()
-            s.flush()
-            return row.activated_at
+            if upsert is None:  # another server's dialect: read, then write
+                row = s.get(InForce, self.robot_id)
+                if row is None:
+                    s.add(InForce(robot_id=self.robot_id, result_id=result_id, activated_by=actor, activated_at=now))
+                else:
+                    row.result_id, row.activated_by, row.activated_at = result_id, actor, now
+                return now
+            values = {"result_id": result_id, "activated_by": actor, "activated_at": now}
+            stmt = upsert(InForce).values(robot_id=self.robot_id, **values)
+            s.execute(stmt.on_conflict_do_update(index_elements=[InForce.robot_id], set_=values))
+        return now
 
     def in_force(self) -> tuple[int, dict, datetime] | None:
         """The robot's calibration in force as stored: ``(result id, result file, activated at)``."""

@@ -124,3 +124,42 @@ def test_a_token_label_is_refused_where_its_actor_would_not_fit_the_stored_colum
         s.add(SessionRow(id="label-test", robot_id="or-1", created_by=actor, robot={}))
     with db.session() as s:
         assert s.get(SessionRow, "label-test").created_by == actor
+
+
+def test_activations_at_once_all_succeed_and_one_is_in_force(db_url):
+    """Eight activations at once, on a robot with none in force yet, then on one with: each one
+    stores (a read-then-insert let two first ones both insert; the loser was a 500)."""
+    import threading
+
+    from app.db import ResultRow, SessionRow
+    from app.services.sessions import SessionService
+
+    db = open_database(db_url)
+    with db.session() as s:
+        s.add(SessionRow(id="activations", robot_id="or-9", created_by="t", robot={}))
+        s.flush()
+        result = {"session_id": "activations", "created_by": "t", "method": "m", "pose_indices": [], "result": {}}
+        rows = [ResultRow(**result) for _ in range(8)]
+        s.add_all(rows)
+        s.flush()
+        result_ids = [r.id for r in rows]
+    errors: list[str] = []
+    for robot in ("or-9", "or-9", "or-10"):
+        service = SessionService(db, robot_id=robot, default_robot={})
+        barrier = threading.Barrier(len(result_ids))
+
+        def activate(rid: int, service=service, barrier=barrier) -> None:
+            barrier.wait()
+            try:
+                service.record_activation(rid, f"technician:{rid}")
+            except Exception as exc:  # the test's finding: which one, and why
+                errors.append(f"{type(exc).__name__}: {str(exc).splitlines()[0]}")
+
+        threads = [threading.Thread(target=activate, args=(rid,)) for rid in result_ids]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(60)
+        assert not errors, errors
+        result_id, _, _ = service.in_force()
+        assert result_id in result_ids
