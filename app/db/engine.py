@@ -46,6 +46,11 @@ class Database:
         kwargs: dict = {}
         if url.startswith("sqlite"):
             kwargs["connect_args"] = {"check_same_thread": False, "timeout": 5}
+        else:
+            # A server's connections can be closed under the pool (the server restarted or failed
+            # over, an idle connection dropped): each is checked when taken, so the next write (an
+            # e-stop's audit entry) gets a live one instead of failing.
+            kwargs["pool_pre_ping"] = True
         self.engine: Engine = create_engine(url, **kwargs)
         if url.startswith("sqlite"):
             event.listen(self.engine, "connect", _sqlite_pragmas)
