@@ -157,6 +157,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
 
 def _cmd_token_create(args: argparse.Namespace) -> int:
+    from sqlalchemy.engine import make_url
+
     from app.auth import ROLES, create_token
     from app.db import open_database
 
@@ -168,7 +170,8 @@ def _cmd_token_create(args: argparse.Namespace) -> int:
         sys.stdout.write(create_token(db, args.role, label=args.label or "") + "\n")
     finally:
         db.close()
-    sys.stderr.write(f"hybridcal: a new {args.role} token (shown once; stored hashed in {settings.url})\n")
+    where = make_url(settings.url).render_as_string(hide_password=True)  # a server URL's password stays out of logs
+    sys.stderr.write(f"hybridcal: a new {args.role} token (shown once; stored hashed in {where})\n")
     return 0
 
 

@@ -190,3 +190,24 @@ def test_connections_closed_by_the_server_are_replaced_before_the_next_write(bac
     store.append({"seq": 1, "hash": "1" * 64, "event": "after"})
     assert [e["event"] for e in store.entries()] == ["before", "after"]
     assert authenticate(db, token).label == "restart"
+
+
+def test_token_create_stores_the_token_and_keeps_the_urls_password_out_of_its_output(backend, db_url, tmp_path, capsys):
+    """``hybridcal token create --database-url URL``: the token on stdout works; stderr names the
+    database without the URL's password (it lands in terminal scrollback and CI logs); a label
+    too long to store is one line and exit 2."""
+    from sqlalchemy.engine import make_url
+
+    from app.cli import main
+
+    url = db_url
+    if backend == "postgresql":  # the test cluster trusts its socket: any password is accepted
+        url = make_url(db_url).set(password="s3cret-pw").render_as_string(hide_password=False)
+    args = ["token", "create", "--role", "observer", "--label", "ci", "--data-dir", str(tmp_path)]
+    assert main([*args, "--database-url", url]) == 0
+    out, err = capsys.readouterr()
+    assert authenticate(open_database(db_url), out.strip()).label == "ci"
+    assert "s3cret-pw" not in err and "stored hashed in" in err, err
+    assert main([*args[:-4], "--label", "x" * 60, "--data-dir", str(tmp_path), "--database-url", url]) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and len(err.strip().splitlines()) == 1 and "label" in err, err
