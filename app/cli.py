@@ -92,9 +92,13 @@ def _cmd_serve(args: argparse.Namespace) -> int:
             )
     except (PortInUse, HardwareError) as exc:
         raise InputError(str(exc)) from None
+    from app.db import open_database
+
+    # Opened (and migrated) once before the service starts: a database that cannot be is one line
+    # here (DatabaseUnavailable), not a traceback from the service's startup.
+    open_database(settings.url).close()
     if args.create_tokens:
         from app.auth import create_token
-        from app.db import open_database
 
         db = open_database(settings.url)
         for role in ("observer", "technician", "surgeon", "admin"):

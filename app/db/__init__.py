@@ -1,7 +1,7 @@
 """Persistence: SQLAlchemy 2 models, the engine (SQLite with WAL and synchronous=FULL, or any URL
 such as PostgreSQL) and Alembic migrations."""
 
-from .engine import Database, open_database
+from .engine import Database, DatabaseUnavailable, open_database
 from .models import (
     ApiToken,
     AuditEntry,
@@ -21,6 +21,7 @@ __all__ = [
     "Base",
     "BoneModelRow",
     "Database",
+    "DatabaseUnavailable",
     "InForce",
     "PoseRow",
     "RegionRow",

@@ -14,8 +14,11 @@ from pathlib import Path
 from alembic import command
 from alembic.config import Config
 from sqlalchemy import create_engine, event
-from sqlalchemy.engine import Engine
+from sqlalchemy.engine import Engine, make_url
+from sqlalchemy.exc import ArgumentError, DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
+
+from calib_core.errors import InputError
 
 MIGRATIONS = Path(__file__).resolve().parent.parent / "migrations"
 # The key of the PostgreSQL advisory lock that serialises migrations (any constant: "hybr").
@@ -86,19 +89,41 @@ class Database:
         self.engine.dispose()
 
 
+class DatabaseUnavailable(InputError):
+    """The database cannot be opened: a malformed URL, a driver not installed, a server that does
+    not answer or refuses the login, a schema that cannot be migrated. The CLI says it in one line."""
+
+
 def open_database(url: str) -> Database:
     """Open ``url`` (creating the SQLite file's folder), migrate it, and return it.
 
     Two processes opening a new SQLite file at once (``hybridcal token create`` ×4) would both
     create the tables; an exclusive lock on a file beside the database serialises the migration
     (on PostgreSQL an advisory lock does: :meth:`Database.migrate`)."""
-    db = Database(url)
-    if url.startswith("sqlite:///"):
-        path = Path(url.removeprefix("sqlite:///"))
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with open(path.with_name(path.name + ".migrate.lock"), "w") as lock:
-            fcntl.flock(lock, fcntl.LOCK_EX)
+    try:
+        db = Database(url)
+        if url.startswith("sqlite:///"):
+            path = Path(url.removeprefix("sqlite:///"))
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with open(path.with_name(path.name + ".migrate.lock"), "w") as lock:
+                fcntl.flock(lock, fcntl.LOCK_EX)
+                db.migrate()
+        else:
             db.migrate()
-    else:
-        db.migrate()
+    except (ArgumentError, ImportError, DBAPIError) as exc:
+        raise DatabaseUnavailable(f"cannot open the database {_shown(url)}: {_first_line(exc)}") from None
     return db
+
+
+def _shown(url: str) -> str:
+    """``url`` without its password (error messages end up in logs)."""
+    try:
+        return make_url(url).render_as_string(hide_password=True)
+    except ArgumentError:
+        return "(not a database URL)"
+
+
+def _first_line(exc: BaseException) -> str:
+    orig = getattr(exc, "orig", None) or exc  # the driver's own message, without SQLAlchemy's SQL dump
+    lines = str(orig).strip().splitlines()
+    return lines[0] if lines else type(orig).__name__

@@ -211,3 +211,25 @@ def test_token_create_stores_the_token_and_keeps_the_urls_password_out_of_its_ou
     assert main([*args[:-4], "--label", "x" * 60, "--data-dir", str(tmp_path), "--database-url", url]) == 2
     out, err = capsys.readouterr()
     assert out == "" and len(err.strip().splitlines()) == 1 and "label" in err, err
+
+
+def test_a_database_that_cannot_be_opened_is_one_line_from_token_create_and_serve(backend, db_url, tmp_path, capsys):
+    """A malformed URL, a driver that is not installed, a server database that does not exist:
+    one line naming the database (without its password) and exit 2, before anything starts; it
+    was a traceback (and from serve, one of the service's startup)."""
+    from sqlalchemy.engine import make_url
+
+    from app.cli import main
+
+    if backend == "sqlite":
+        urls = ["not a url", "mysql://who:s3cret-pw@db/x"]  # MySQLdb is not installed
+    else:
+        urls = [make_url(db_url).set(database="hc_no_such_db", password="s3cret-pw").render_as_string(False)]
+    ports = ["--port", "0", "--viewer-port", "0", "--data-dir", str(tmp_path)]
+    for url in urls:
+        for args in (["token", "create", "--role", "observer"], ["serve", "--sim", *ports]):
+            assert main([*args, "--database-url", url]) == 2, (args, url)
+            out, err = capsys.readouterr()
+            lines = err.strip().splitlines()
+            assert len(lines) == 1 and lines[0].startswith("hybridcal: error: cannot open the database"), err
+            assert "s3cret-pw" not in err and out == "", err
