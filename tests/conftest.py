@@ -38,7 +38,7 @@ def pytest_collection_modifyitems(config, items):
             group = "browser" if module.startswith("tests/e2e/browser/") else module
             callspec = getattr(item, "callspec", None)
             if callspec is not None and callspec.params.get("backend") == "postgresql":
-                group += "[postgresql]"
+                group += ":postgresql"  # no brackets: xdist takes a group ending in "]" for a test id
             item.add_marker(pytest.mark.xdist_group(group))
 
 
