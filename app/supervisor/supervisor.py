@@ -40,7 +40,7 @@ log = logging.getLogger(__name__)
 
 JOINT_HISTORY = 100  # joint readings kept (2 s at the 50 Hz tick: latency ≪ that)
 
-HIGH_PRIORITY_ALARMS = frozenset({"estop", "consistency_fault", "calibration_invalidated", "guard_lost"})
+HIGH_PRIORITY_ALARMS = frozenset({"estop", "robot_fault", "consistency_fault", "calibration_invalidated", "guard_lost"})
 MOTION_MODES = frozenset({Mode.CALIBRATING, Mode.ACTIVE, Mode.TELE_SURGICAL})
 
 
@@ -49,6 +49,8 @@ class SupervisorConfig:
     max_pose_age_s: float = 0.1  # tracked pose older than this is stale (the service derives it: PoseAgeBudget)
     fresh_frames_to_resume: int = 5  # after stale tracking, this many valid poses before it counts as fresh again
     heartbeat_timeout_s: float = 0.2  # handles silent longer than this are lost
+    # The robot's controller silent longer than this (no good reading) is a robot fault: latched.
+    robot_heartbeat_timeout_s: float = 1.0
     max_calibration_age_s: float = 12 * 3600.0
     max_calibration_error_mm: float = 0.5  # mean |t_c − t_m| after calibration
     consistency_tolerance_mm: float = 2.0  # camera vs kinematic platform position
@@ -206,6 +208,9 @@ class Supervisor:
         # of its capture time, not of now (a moving arm is a frame plus the latency further on).
         self._joint_history = History(maxlen=JOINT_HISTORY)
         self._handles: tuple[bool, float] | None = None  # engaged, last heartbeat time
+        # The robot controller's last good reply (clock) and the fault it reports; None: no robot
+        # reports (a supervisor on its own, in tests): then nothing is judged.
+        self._robot: tuple[float | None, str | None] | None = None
         self._calibration: CalibrationInForce | None = None
         self._camera_regions: list[Region] = list(regions or [])
         self._model_regions: list[Region] = []  # model (CT) frame: placed by the registration in force
@@ -259,6 +264,27 @@ class Supervisor:
     def observe_handles(self, engaged: bool, timestamp: float | None = None) -> None:
         """A heartbeat of the surgeon's handles (engaged or not)."""
         self._handles = (bool(engaged), self.clock() if timestamp is None else float(timestamp))
+
+    def observe_robot(self, last_reply: float | None, fault: str | None = None) -> None:
+        """The robot controller's heartbeat: the time (clock) of its last good reply (None: none
+        yet) and the fault it reports (None: none). :meth:`tick` latches ``fault`` when the reply
+        is older than ``robot_heartbeat_timeout_s`` or a fault is reported."""
+        self._robot = (None if last_reply is None else float(last_reply), fault)
+
+    def robot_fault(self) -> str | None:
+        """Why the robot's controller counts as lost now (the reason audited), or None."""
+        if self._robot is None:
+            return None
+        last, fault = self._robot
+        if fault:
+            return fault
+        limit = self.config.robot_heartbeat_timeout_s
+        if last is None:
+            return "the robot controller has not answered yet"
+        age = self.clock() - last
+        if age > limit:
+            return f"the robot controller's heartbeat was lost: no reply for {age:.2f} s (limit {limit:g} s)"
+        return None
 
     @property
     def regions(self) -> list[Region]:
@@ -627,6 +653,11 @@ class Supervisor:
     def tick(self) -> list[Outcome]:
         """Periodic re-check: heartbeat, tracking freshness, risk level, the active guards."""
         out: list[Outcome] = []
+        # A lost robot first: latched like the e-stop (no guard stands between), and again after a
+        # reset while the controller is still lost.
+        lost = self.robot_fault()
+        if lost is not None and self._mode is not Mode.FAULT:
+            out.append(self.handle(Event.ROBOT_FAULT, actor="supervisor", reason=lost, guards=self._last_guards))
         # The mode before the guards: guards computed before a takeover must not be read as the
         # handles of the tele-surgical mode that began after them (they would release the surgeon).
         mode = self._mode

@@ -37,6 +37,7 @@ class Event(StrEnum):
     TAKEOVER = "takeover"  # the surgeon engages the handles
     HANDLES_RELEASED = "handles_released"
     HEARTBEAT_LOST = "heartbeat_lost"  # the handles stopped reporting
+    ROBOT_FAULT = "robot_fault"  # the robot's controller stopped answering or reports a fault
     TRACKING_STALE = "tracking_stale"
     TRACKING_FRESH = "tracking_fresh"
     RISK_CHANGED = "risk_changed"
@@ -56,7 +57,8 @@ REQUESTS = {
     Mode.ACTIVE: Event.REQUEST_ACTIVE,
     Mode.TELE_SURGICAL: Event.REQUEST_TELE_SURGICAL,
 }
-"""``POST /mode {"target": ...}`` maps to these events; ``fault`` is entered only by e-stop."""
+"""``POST /mode {"target": ...}`` maps to these events; ``fault`` is entered only by e-stop (and by
+the supervisor itself on a robot fault: no request can ask for it)."""
 
 ACTIVE_GUARDS = (
     "calibration_in_force",
@@ -100,6 +102,7 @@ E = Event
 IN_FAULT = "the robot is in fault: only reset (after the cause is cleared) leaves it"
 HOLD = "the robot holds: "
 ESTOP = _t(F, alarm="estop", reason="emergency stop")
+ROBOT_FAULT = _t(F, alarm="robot_fault", reason="robot fault")
 TAKEOVER = _t(T, reason="surgeon takeover through the handles")
 TO_STANDBY = _t(S, reason="standby requested")
 TO_TELE = _t(T, guards=TELE_GUARDS, reason="tele-surgical operation")
@@ -143,6 +146,15 @@ ROWS: dict[Event, dict[Mode, Rule]] = {
     },
     # Safety-reducing, unconditional, from everywhere.
     E.ESTOP: {S: ESTOP, C: ESTOP, A: ESTOP, T: ESTOP, F: _stay("already in fault (e-stop latched again)")},
+    # The robot's controller lost (no reply within the heartbeat timeout, port gone, a controller
+    # error): latched like the e-stop, from everywhere; only reset leaves it.
+    E.ROBOT_FAULT: {
+        S: ROBOT_FAULT,
+        C: ROBOT_FAULT,
+        A: ROBOT_FAULT,
+        T: ROBOT_FAULT,
+        F: _stay("already in fault (robot fault)"),
+    },
     E.TAKEOVER: {
         S: TAKEOVER,
         C: TAKEOVER,

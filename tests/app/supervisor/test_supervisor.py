@@ -259,7 +259,8 @@ def test_each_guard_failing_in_active_leaves_it_on_the_next_tick_with_an_alarm(k
 
 
 def test_alarm_priorities():
-    assert {"estop", "consistency_fault", "calibration_invalidated", "guard_lost"} == HIGH_PRIORITY_ALARMS
+    high = {"estop", "robot_fault", "consistency_fault", "calibration_invalidated", "guard_lost"}
+    assert high == HIGH_PRIORITY_ALARMS
     rig = Rig().enter(Mode.ACTIVE)
     rig.break_guard("near_region")
     rig.sup.tick()

@@ -87,11 +87,19 @@ def test_estop_latches_fault_from_everywhere_unconditionally():
     assert "estop" in HIGH_PRIORITY_ALARMS
 
 
-def test_only_estop_enters_fault_and_only_reset_leaves_it():
+def test_a_robot_fault_latches_fault_unconditionally_from_every_mode():
+    for m in (S, C, A, T):
+        r = TABLE[m, Event.ROBOT_FAULT]
+        assert (r.kind, r.target, r.guards, r.alarm) == ("transition", F, (), "robot_fault")
+    assert TABLE[F, Event.ROBOT_FAULT].kind == "stay"
+    assert "robot_fault" in HIGH_PRIORITY_ALARMS
+
+
+def test_only_estop_and_a_robot_fault_enter_fault_and_only_reset_leaves_it():
     for (m, e), r in TABLE.items():
         lands = r.target if r.kind == "transition" else r.on_guard_failure
-        if lands is F:
-            assert e is Event.ESTOP, (m, e)
+        if lands is F:  # never a request: the e-stop, or the supervisor on a lost robot controller
+            assert e in (Event.ESTOP, Event.ROBOT_FAULT), (m, e)
         if m is F and e is not Event.RESET:
             assert r.kind != "transition" and r.on_guard_failure is None, e
     assert TABLE[F, Event.RESET] == Rule("transition", S, (), None, None, TABLE[F, Event.RESET].reason)
