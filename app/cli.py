@@ -19,10 +19,11 @@ def _settings(args: argparse.Namespace):
     from app.settings import Settings
 
     overrides = {}
-    for key in ("host", "port", "viewer_port", "data_dir", "db", "database_url"):
+    for key in ("host", "port", "viewer_port", "data_dir", "db", "database_url", "robot_serial", "robot_config",
+                "camera_source", "stereo_calibration"):  # fmt: skip
         v = getattr(args, key, None)
         if v is not None:
-            overrides[key] = Path(v) if key in ("data_dir", "db") else v
+            overrides[key] = Path(v) if key in ("data_dir", "db", "robot_config", "stereo_calibration") else v
     if getattr(args, "sim", False):
         overrides["sim"] = True
     if getattr(args, "sim_arm_errors", None) is not None:
@@ -86,10 +87,10 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         check_port_free(settings.host, settings.port)
         if settings.viewer_port:
             check_port_free(settings.host, settings.viewer_port)
-        if not settings.sim:
-            raise HardwareError(
-                "no robot driver is configured: this build drives the simulated robot only (start with --sim)"
-            )
+        if not settings.sim:  # the devices, before anything starts: one line naming what is missing
+            from app.hardware import probe_devices
+
+            probe_devices(settings)
     except (PortInUse, HardwareError) as exc:
         raise InputError(str(exc)) from None
     if args.create_tokens:
@@ -103,7 +104,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     sys.stderr.write(
         f"hybridcal: dashboard and API on http://{settings.host}:{settings.port}/ "
         f"(OpenAPI: /docs), 3D viewer on http://{settings.host}:{settings.viewer_port}/"
-        f"{' (simulated robot and camera)' if settings.sim else ''}\n"
+        f"{' (simulated robot and camera)' if settings.sim else f' (robot on {settings.robot_serial})'}\n"
     )
     server: uvicorn.Server | None = None
     app = create_app(settings, stop_requested=lambda: server is not None and server.should_exit)
@@ -220,6 +221,17 @@ def add_service_commands(sub) -> None:
         help="the simulated arm's kinematic errors and backlash, a scale on issue 12's magnitudes "
         "(0: a perfect arm; default 0.1, see docs/motion.md)",
     )
+    p.add_argument("--robot-serial", metavar="PORT", help="the robot controller's serial port (without --sim)")
+    p.add_argument(
+        "--robot-config", metavar="FILE", help="the SCORBOT adapter's config (default: the ER-4u's, docs/hardware.md)"
+    )
+    p.add_argument(
+        "--camera",
+        dest="camera_source",
+        metavar="SOURCE",
+        help="the stereo camera without --sim: device:L,R (two UVC cameras), device:N (side by side), folder:PATH",
+    )
+    p.add_argument("--stereo", dest="stereo_calibration", metavar="FILE", help="the camera's stereo calibration")
     p.add_argument("--create-tokens", action="store_true", help="print a new token for every role first")
     from calib_core.cli import add_charuco_options
 

@@ -1,17 +1,27 @@
-"""Hardware adapters behind small interfaces, and their simulated versions.
+"""The device interface: where a lab plugs its hardware (docs/hardware.md), and the simulator.
 
-The service talks to three devices, each behind a protocol here: the robot (:class:`Robot`:
-joint readings, motion commands, stop), the stereo camera (:class:`Camera`: frame pairs) and the
-surgeon's handles (:class:`Handles`: engaged + heartbeat). ``--sim`` uses the simulated hybrid
-robot (the seed's Table 1 truth for ``T_a``, ``T_b``; a built arm's kinematic errors and backlash,
-``Settings.sim_arm_errors``), the simulated stereo rig rendering the
-chessboard through :mod:`calib_core.vision.render` (so tracking and capture run the real front
-end on real pixels), and simulated handles driven by the API. Times are the runtime's ``clock``
-(``time.monotonic``, or the simulator's stepped time).
+The service talks to four kinds of device, each behind a :class:`typing.Protocol` here:
 
-A real camera is any :func:`calib_core.vision.tracking.open_source` spec. There is no driver for
-a physical SCORBOT controller in this build: without ``--sim`` the service refuses to start
-rather than pretend (see :func:`make_hardware`).
+- the robot (:class:`Robot`): joint readings, motion commands, stop, in-position, heartbeat and
+  fault; a real one is :class:`app.devices.scorbot.ScorbotRobot` (a SCORBOT controller in ACL over
+  a serial port), the simulated one :class:`SimulatedRobot`;
+- the stereo camera (:class:`Camera`): its calibration and the newest frame pair; a real one is
+  :class:`SourceCamera` over any :func:`calib_core.vision.tracking.open_source` spec (two UVC
+  cameras by index, one side-by-side stream, a folder of pairs);
+- the surgeon's handles (:class:`Handles`): engaged + heartbeat (simulated only in this build);
+- a hand controller (:class:`HandController`): absolute hand positions for teleoperation.
+
+Units and frames: joints in rad (revolute) or mm (prismatic, the triglide's sliders); positions
+in mm, camera frame; times on the runtime's ``clock`` (``time.monotonic``, or the simulator's
+stepped time). Threading: the runtime's tick thread calls the robot's methods 50 times a second
+and requests (captures, tasks) call them too: every method must be thread-safe and quick (no
+serial round trip inside ``joints()``: an adapter polls in its own thread and answers from the
+last reading). ``--sim`` uses the simulated hybrid robot (the seed's Table 1 truth for ``T_a``,
+``T_b``; a built arm's kinematic errors and backlash, ``Settings.sim_arm_errors``), the simulated
+stereo rig rendering the chessboard through :mod:`calib_core.vision.render` (so tracking and
+capture run the real front end on real pixels), and simulated handles driven by the API. Without
+``--sim``, :func:`make_hardware` builds the configured devices or refuses in one line naming what
+is missing.
 """
 
 from __future__ import annotations
@@ -67,20 +77,59 @@ class HandController(Protocol):
 
 
 class Robot(Protocol):
-    """The hybrid robot's controller: joints in ``(q_serial (n,) rad or mm, q_parallel (3,) mm)``."""
+    """The hybrid robot's controller. Joints are ``(q_serial (n,), q_parallel (3,))``: the arm's
+    joints in rad (mm for a prismatic one), the triglide's sliders in mm, in the model's order and
+    zero (:mod:`calib_core.robot`); an adapter converts from its encoders.
 
-    def joints(self) -> tuple[Array, Array]: ...
-    def check_target(self, q_serial: Array, q_parallel: Array) -> None: ...  # InputError off limits
-    def command(self, q_serial: Array, q_parallel: Array) -> None: ...  # move there (straight joint path)
-    def stop(self) -> None: ...  # hold where it is, now
-    def at(self, q_serial: Array, q_parallel: Array) -> bool: ...
+    The supervisor's side: the runtime feeds ``joints()`` and ``heartbeat()`` / ``fault()`` to it
+    every tick; a heartbeat older than ``SupervisorConfig.robot_heartbeat_timeout_s`` or a fault
+    latches ``fault`` (event ``robot_fault``, audited with the reason), as the e-stop does. When
+    motion stops being permitted (standby, fault, a hold) the runtime calls ``stop()`` inside the
+    supervisor's event: it must not block on the device (send and return)."""
+
+    def joints(self) -> tuple[Array, Array]:
+        """The encoders now (the last reading), ``(q_serial (n,) rad, q_parallel (3,) mm)``."""
+        ...
+
+    def check_target(self, q_serial: Array, q_parallel: Array) -> None:
+        """Raise :class:`calib_core.errors.InputError` for joints off the limits or the stroke."""
+        ...
+
+    def command(self, q_serial: Array, q_parallel: Array) -> None:
+        """Move there along the straight joint path (every joint arriving together); returns at
+        once. A newer command replaces one not yet carried out. Checked as ``check_target``."""
+        ...
+
+    def stop(self) -> None:
+        """Hold where it is, now; returns at once (it never waits for the device)."""
+        ...
+
+    def at(self, q_serial: Array, q_parallel: Array) -> bool:
+        """Whether the encoders are at those joints (to the device's in-position window)."""
+        ...
+
     @property
-    def moving(self) -> bool: ...
-    def step(self, dt: float) -> None: ...  # a simulator's motion; a real controller moves by itself
+    def moving(self) -> bool:
+        """Whether a commanded target is not reached yet."""
+        ...
+
+    def step(self, dt: float) -> None:
+        """A simulator's motion over ``dt`` s; a real controller moves by itself (no-op)."""
+        ...
+
+    def heartbeat(self) -> float | None:
+        """The time (runtime clock, s) of the device's last good reply; None before the first."""
+        ...
+
+    def fault(self) -> str | None:
+        """Why the robot cannot be driven now (port gone, a controller error), or None."""
+        ...
 
 
 class Camera(Protocol):
-    """The stereo camera: ``camera`` its calibration, ``grab()`` the newest pair (None: no frames)."""
+    """The stereo camera: ``camera`` its calibration (:class:`StereoCamera`, mm, left camera
+    frame), ``alive`` False when it delivers nothing, ``grab()`` the newest pair stamped with its
+    capture time (runtime clock), or None (no frame)."""
 
     camera: StereoCamera
     alive: bool
@@ -89,7 +138,8 @@ class Camera(Protocol):
 
 
 class Handles(Protocol):
-    """The surgeon's handles: ``heartbeat()`` is ``(engaged, time)`` while the device reports, else None."""
+    """The surgeon's handles: ``heartbeat()`` is ``(engaged, time)`` while the device reports, else
+    None; the supervisor releases tele-surgical when it is older than ``heartbeat_timeout_s``."""
 
     engaged: bool
 
@@ -207,6 +257,13 @@ class SimulatedRobot:
     @property
     def moving(self) -> bool:
         return self._target is not None
+
+    def heartbeat(self) -> float | None:
+        """The simulator always answers: now."""
+        return self.clock()
+
+    def fault(self) -> str | None:
+        return None
 
     def step(self, dt: float) -> None:
         """Advance along the straight line in joint space (every joint arrives at the same time),
@@ -326,6 +383,45 @@ def simulated_patient():
     return Patient()
 
 
+class SourceCamera:
+    """A real stereo camera: frames from a :func:`calib_core.vision.tracking.open_source` spec
+    (``device:0,1`` two UVC cameras, ``device:0`` one side-by-side stream, ``folder:PATH`` pairs
+    of images), its calibration from a stereo file (:meth:`StereoCamera.load`). The source is
+    opened on the first :meth:`grab` (captures); tracking opens its own in its process."""
+
+    def __init__(self, spec: str, camera: StereoCamera):
+        self.spec, self.camera = spec, camera
+        self.alive = True
+        self._source = None
+        self._lock = threading.Lock()
+
+    def grab(self) -> StereoFrame | None:
+        from calib_core.vision.tracking import open_source
+
+        with self._lock:
+            if self._source is None:
+                self._source = open_source(self.spec)
+            return self._source.read()
+
+    def close(self) -> None:
+        with self._lock:
+            if self._source is not None:
+                self._source.close()
+                self._source = None
+
+
+class NoHandles:
+    """No handles device: never a heartbeat. ``tele_surgical`` needs the handles' heartbeat, so it
+    cannot be entered by request, and a takeover (always accepted) holds in ``standby`` at the next
+    tick (``heartbeat_lost``): the robot stops rather than follow a surgeon it cannot hear."""
+
+    def __init__(self) -> None:
+        self.engaged = False
+
+    def heartbeat(self) -> tuple[bool, float] | None:
+        return None
+
+
 @dataclass
 class Hardware:
     robot: Robot
@@ -337,11 +433,95 @@ class Hardware:
     # WebSocket's delta messages drive it.
     hand: HandController | None = None
 
+    def close(self) -> None:
+        """Release the devices (a serial port, a camera); the simulator's have nothing to release."""
+        for device in (self.robot, self.camera):
+            close = getattr(device, "close", None)
+            if close is not None:
+                close()
+
     @property
     def patient(self):
         """The simulated patient (``calib_core.anatomy.phantom.Patient``, with its true
         ``T_camera_model``), or None without the simulator."""
         return None if self.patient_factory is None else self.patient_factory()
+
+
+@dataclass(frozen=True)
+class DeviceConfig:
+    """The physical devices ``serve`` starts with (without ``--sim``): the robot controller's
+    serial port and its adapter config (None: the shipped ER-4u defaults), the camera source
+    spec and its stereo calibration file."""
+
+    robot_serial: str | None = None
+    robot_config: str | None = None
+    camera_source: str | None = None
+    stereo: str | None = None
+
+    def missing(self) -> list[str]:
+        """What is not configured, one phrase per device (empty: all there)."""
+        out = []
+        if not self.robot_serial:
+            out.append("no robot: give --robot-serial PORT")
+        if not self.camera_source:
+            out.append("no camera: give --camera SOURCE (device:L,R, device:N side by side, folder:PATH)")
+        elif not self.stereo:
+            out.append("no stereo calibration for the camera: give --stereo FILE")
+        return out
+
+
+def device_config(settings) -> DeviceConfig:
+    """The devices an :class:`app.settings.Settings` configures."""
+    return DeviceConfig(
+        robot_serial=settings.robot_serial,
+        robot_config=None if settings.robot_config is None else str(settings.robot_config),
+        camera_source=settings.camera_source,
+        stereo=None if settings.stereo_calibration is None else str(settings.stereo_calibration),
+    )
+
+
+def probe_devices(settings) -> None:
+    """Open every configured device once and close it again (``serve`` before it starts):
+    :class:`HardwareError` in one line naming what is missing, what cannot be opened, or what
+    does not answer (the robot's encoders, a camera's first frame)."""
+    from calib_core.formats import default_robot
+    from calib_core.vision.tracking import open_source
+
+    hardware = make_real_hardware(default_robot(), device_config(settings))
+    try:
+        try:
+            source = open_source(settings.camera_source)
+        except Exception as exc:  # CameraError, InputError, a folder without pairs: one line
+            raise HardwareError(f"cannot open the camera {settings.camera_source}: {exc}") from None
+        try:
+            if source.read() is None:
+                raise HardwareError(f"the camera {settings.camera_source} gives no frame")
+        finally:
+            source.close()
+    finally:
+        hardware.close()
+
+
+def make_real_hardware(
+    robot: HybridRobot, devices: DeviceConfig, *, clock: Callable[[], float] = time.monotonic
+) -> Hardware:
+    """The configured devices, opened: :class:`HardwareError` in one line naming what is missing
+    or what does not answer (the robot controller must give an encoder reading)."""
+    from app.devices.scorbot import AclError, ScorbotConfig, ScorbotRobot
+
+    missing = devices.missing()
+    if missing:
+        raise HardwareError("; ".join(missing) + " (or --sim: the simulated robot and camera)")
+    try:
+        stereo = StereoCamera.load(devices.stereo)
+    except Exception as exc:  # whatever the file holds: one line
+        raise HardwareError(f"cannot load the stereo calibration {devices.stereo}: {exc}") from None
+    try:
+        config = ScorbotConfig.load(devices.robot_config)
+        r = ScorbotRobot(devices.robot_serial, robot, config, clock=clock).start()
+    except (AclError, InputError) as exc:
+        raise HardwareError(str(exc)) from None
+    return Hardware(r, SourceCamera(devices.camera_source, stereo), NoHandles(), simulated=False)
 
 
 def make_hardware(
@@ -353,15 +533,14 @@ def make_hardware(
     clock: Callable[[], float] = time.monotonic,
     occluders=(),
     arm_errors: float = 0.0,
+    devices: DeviceConfig | None = None,
 ) -> Hardware:
-    """The devices: the simulator with ``sim`` (``T_a``, ``T_b`` its truth); otherwise refuse (no
-    physical driver in this build). ``occluders``: simulated hands over a ChArUco board (polygons,
-    board mm); ``arm_errors``: the simulated arm's kinematic errors and backlash (a scale, see
-    :class:`SimulatedRobot`)."""
+    """The devices: the simulator with ``sim`` (``T_a``, ``T_b`` its truth); otherwise the configured
+    ``devices`` (:func:`make_real_hardware`; none: refused in one line). ``occluders``: simulated
+    hands over a ChArUco board (polygons, board mm); ``arm_errors``: the simulated arm's kinematic
+    errors and backlash (a scale, see :class:`SimulatedRobot`)."""
     if not sim:
-        raise HardwareError(
-            "no robot driver is configured: this build drives the simulated robot only (start with --sim)"
-        )
+        return make_real_hardware(robot, devices or DeviceConfig(), clock=clock)
     if robot.pattern_rows is None or robot.pattern_cols is None:
         raise InputError("the robot description needs pattern rows and cols for the simulated camera")
     r = SimulatedRobot(robot, T_a, T_b, arm_errors=arm_errors, clock=clock)

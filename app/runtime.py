@@ -31,7 +31,7 @@ from datetime import UTC, datetime
 import numpy as np
 
 from app.events import EventHub
-from app.hardware import CAMERA_LATENCY_S, Hardware, make_hardware, simulator_truth
+from app.hardware import CAMERA_LATENCY_S, Hardware, device_config, make_hardware, simulator_truth
 from app.motion.controller import MotionController
 from app.services.audit import AuditStore
 from app.settings import Settings
@@ -77,7 +77,7 @@ class Runtime:
         occluders = tuple(tuple(map(tuple, poly)) for poly in settings.sim_occluders)
         self.hardware: Hardware = make_hardware(
             self.robot, sim=settings.sim, T_a=T_a_true, T_b=T_b_true, clock=self.clock, occluders=occluders,
-            arm_errors=settings.sim_arm_errors,
+            arm_errors=settings.sim_arm_errors, devices=None if settings.sim else device_config(settings),
         )  # fmt: skip
         self.stereo = self.hardware.camera.camera
         self.last_track: TrackedPose | None = None
@@ -89,6 +89,9 @@ class Runtime:
             spec = WorkerSpec(
                 self.robot_description, T_a_true.tolist(), T_b_true.tolist(), self.robot.serial.dof, TRACK_HZ,
                 occluders, settings.sim_arm_errors,
+                # A real camera: the worker opens the source itself and tracks with its calibration.
+                None if settings.sim else settings.camera_source,
+                None if settings.sim else str(settings.stereo_calibration),
             )  # fmt: skip
             self._tracking = TrackingProcess(spec, self._observe_track)
         self.audit_verification = None
@@ -105,6 +108,7 @@ class Runtime:
                 max_calibration_age_s=settings.calibration_max_age_h * 3600.0,
                 max_calibration_error_mm=settings.calibration_max_error_mm,
                 tool_offset_mm=tuple(float(v) for v in self.robot.tool_point),
+                robot_heartbeat_timeout_s=settings.robot_heartbeat_timeout_s,
             ),
             robot=self.robot,
             clock=self.clock,
@@ -247,6 +251,7 @@ class Runtime:
         for t in threads:
             t.join(timeout=self.STOP_JOIN_S)
         self._tracking.stop()
+        self.hardware.close()  # the serial port, a camera (bounded: the adapter's thread joins in 2 s at worst)
 
     def predicted_platform(self):
         """``T_camera_platform`` (4, 4) the kinematics expect at the robot's joints now with the
@@ -328,6 +333,8 @@ class Runtime:
                 self._tracking.frame()
             q, p = self.hardware.robot.joints()
             self.supervisor.observe_joints(q, p)
+            # The controller's heartbeat: a lost one latches fault at this tick (robot_fault).
+            self.supervisor.observe_robot(self.hardware.robot.heartbeat(), self.hardware.robot.fault())
             beat = self.hardware.handles.heartbeat()
             if beat is not None:
                 self.supervisor.observe_handles(*beat)

@@ -47,6 +47,15 @@ class Settings(BaseSettings):
     max_model_bytes: int = 64 * 1024 * 1024  # a bone model's mesh file (POST /models)
     calibration_max_age_h: float = Field(12.0, gt=0)
     calibration_max_error_mm: float = Field(0.5, gt=0)  # mean |t_c − t_m| after calibration
+    # The physical devices (without sim; docs/hardware.md): the robot controller's serial port
+    # (e.g. /dev/ttyUSB0) and its adapter config (None: the shipped ER-4u defaults), the camera
+    # source (calib_core.vision.tracking.open_source: "device:0,1", "device:0" side by side,
+    # "folder:PATH") and its stereo calibration file.
+    robot_serial: str | None = None
+    robot_config: Path | None = None
+    camera_source: str | None = None
+    stereo_calibration: Path | None = None
+    robot_heartbeat_timeout_s: float = Field(1.0, gt=0, le=10)  # the controller silent longer: fault
 
     @property
     def url(self) -> str:

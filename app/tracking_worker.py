@@ -49,6 +49,8 @@ class WorkerSpec:
     rate_hz: float
     occluders: tuple = ()  # simulated hands over a ChArUco board (polygons, board mm), as the service's camera
     arm_errors: float = 0.0  # the simulated arm's errors and backlash (Settings.sim_arm_errors), as the service's robot
+    camera_source: str | None = None  # a real camera (open_source spec); None: the simulator renders
+    stereo: str | None = None  # the real camera's stereo calibration file
 
 
 SAFETY_NICE = -5  # the tracking process and the service's safety threads: ahead of request work
@@ -135,13 +137,21 @@ def _worker(spec: WorkerSpec, parent: int, joints, alive, poses, control) -> Non
     from calib_core.vision.tracking import StereoFrame
 
     robot = parse_robot(spec.robot_description)
-    camera = default_stereo_camera()
-    # The built arm (the simulator's truth, as app.hardware.SimulatedRobot's): rendered at the joints'
-    # outputs, the published encoders less the backlash; the prediction below uses the nominal model.
-    images = SimulatedImages(
-        true_robot(robot, spec.arm_errors), np.asarray(spec.T_a), np.asarray(spec.T_b), camera, seed=11,
-        occluders=spec.occluders,
-    )  # fmt: skip
+    source = images = None
+    if spec.camera_source is not None:  # a real camera: its frames, stamped at capture (CLOCK_MONOTONIC)
+        from calib_core.vision.camera import StereoCamera
+        from calib_core.vision.tracking import open_source
+
+        camera = StereoCamera.load(spec.stereo)
+        source = open_source(spec.camera_source)
+    else:
+        camera = default_stereo_camera()
+        # The built arm (the simulator's truth, as app.hardware.SimulatedRobot's): rendered at the joints'
+        # outputs, the published encoders less the backlash; the prediction below uses the nominal model.
+        images = SimulatedImages(
+            true_robot(robot, spec.arm_errors), np.asarray(spec.T_a), np.asarray(spec.T_b), camera, seed=11,
+            occluders=spec.occluders,
+        )  # fmt: skip
     backlash = None
     tracker = tracker_for(camera, robot)  # the chessboard's Tracker, or ChArUco's
     period = 1.0 / spec.rate_hz
@@ -155,22 +165,27 @@ def _worker(spec: WorkerSpec, parent: int, joints, alive, poses, control) -> Non
             fresh = _read_joints(joints)
             values = values if fresh is None else fresh  # torn on every try (cannot last): the last joints
             q_s, q_p, calibration = _unpack(values, spec.n_serial)
-            if backlash is None:  # the play starts centred at the first joints seen
-                backlash = joint_backlash(q_s, q_p, spec.arm_errors)
-            t = time.monotonic()
-            left, right = images.pair(backlash[0].update(q_s), backlash[1].update(q_p))
+            if source is not None:
+                frame = source.read()
+            else:
+                if backlash is None:  # the play starts centred at the first joints seen
+                    backlash = joint_backlash(q_s, q_p, spec.arm_errors)
+                t = time.monotonic()
+                frame = StereoFrame(*images.pair(backlash[0].update(q_s), backlash[1].update(q_p)), t)
 
             def predicted(q_s=q_s, q_p=q_p, calibration=calibration):
                 # What the kinematics expect with the calibration in force: it resolves a board whose
                 # half turn the colours cannot tell (evaluated only then, by the tracker).
                 return None if calibration is None else robot.forward(q_s, q_p, *calibration)
 
-            tp = tracker.process(StereoFrame(left, right, t), predicted=predicted)
+            tp = None if frame is None else tracker.process(frame, predicted=predicted)
             try:
-                poses.send(
-                    (tp.timestamp, tp.valid, None if tp.T_camera_platform is None else tp.T_camera_platform.tolist(),
-                     tp.status, tp.reason, tp.method, time.monotonic() - t0)
-                )  # fmt: skip
+                if tp is not None:  # no frame (a camera that gives none, a folder replayed to its end): no pose
+                    poses.send(
+                        (tp.timestamp, tp.valid,
+                         None if tp.T_camera_platform is None else tp.T_camera_platform.tolist(),
+                         tp.status, tp.reason, tp.method, time.monotonic() - t0)
+                    )  # fmt: skip
             except OSError:  # the service closed its end or is gone
                 return
         # Sleep out the period; any message on the control pipe, or its EOF, is the stop.

@@ -267,9 +267,11 @@ class ScorbotRobot:
         :class:`AclTimeout` (one line naming the port) if there is none in time."""
         self._thread.start()
         if not self._first.wait(first_reading_timeout_s):
-            reason = self._fault or self._last_error or "no encoder reading"
+            fault, last = self._fault, self._last_error
             self.close()
-            raise AclTimeout(f"the robot controller on {self.path} does not answer: {reason}")
+            if fault:  # the port itself: the message names it
+                raise PortGone(fault)
+            raise AclTimeout(f"the robot controller on {self.path} does not answer: {last or 'no encoder reading'}")
         return self
 
     def close(self) -> None:
