@@ -215,7 +215,9 @@ class Runtime:
             return self._start_thread(self._stepped_loop, "hybridcal-stepped")
         self._tracking.start(*self.hardware.robot.joints())
         # The renderer's caches for captures (~1 s): in a daemon thread, so a stop need not wait.
-        warm = threading.Thread(target=self.hardware.camera.grab, name="hybridcal-camera-warm-up", daemon=True)
+        # (A real camera is not opened here: its device belongs to the tracking worker until a capture.)
+        warm_up = self.hardware.camera.grab if self.hardware.simulated else lambda: None
+        warm = threading.Thread(target=warm_up, name="hybridcal-camera-warm-up", daemon=True)
         warm.start()
         deadline = time.monotonic() + first_pose_timeout_s
         while not self._first_frame.is_set():

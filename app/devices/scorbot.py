@@ -266,7 +266,11 @@ class ScorbotRobot:
         """Open the port and wait for the first encoder reading; :class:`PortGone` or
         :class:`AclTimeout` (one line naming the port) if there is none in time."""
         self._thread.start()
-        if not self._first.wait(first_reading_timeout_s):
+        deadline = time.monotonic() + first_reading_timeout_s
+        # Until the first reading, or the port's own failure (no point in waiting out the timeout then).
+        while not self._first.wait(0.05) and self._fault is None and time.monotonic() < deadline:
+            pass
+        if not self._first.is_set():
             fault, last = self._fault, self._last_error
             self.close()
             if fault:  # the port itself: the message names it

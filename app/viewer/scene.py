@@ -188,10 +188,17 @@ class Viewer:
 
     # ------------------------------------------------------------------------------ set-up
     def _frames_in_use(self) -> tuple[Array, Array]:
-        """``T_a``, ``T_b`` of the calibration in force, else the hardware's nominal ones."""
+        """``T_a``, ``T_b`` of the calibration in force, else the hardware's nominal ones (a real
+        robot's adapter has none: the seed's nominal placement, Table 1)."""
         cal = self.runtime.calibration
         hw = self.runtime.hardware.robot
-        return (cal.T_a, cal.T_b) if cal is not None else (hw.T_a, hw.T_b)
+        if cal is not None:
+            return cal.T_a, cal.T_b
+        if not hasattr(hw, "T_a"):
+            from calib_core.simulate import SimulationConfig
+
+            return SimulationConfig().nominal
+        return hw.T_a, hw.T_b
 
     def _build_scene(self) -> None:
         rt, sc = self.runtime, self.server.scene

@@ -68,13 +68,16 @@ class Server:
         viewer_port: int | None = None,
         log: Path,
         env: dict[str, str] | None = None,
+        devices: list[str] | None = None,
     ):
-        """``env``: variables added to the server's environment (e.g. ``HYBRIDCAL_CLOCK=stepped``)."""
+        """``env``: variables added to the server's environment (e.g. ``HYBRIDCAL_CLOCK=stepped``);
+        ``devices``: real devices' flags instead of ``--sim`` (``--robot-serial PORT ...``)."""
         self.data_dir = Path(data_dir)
         self.env = {**ENV, **(env or {})}
         self.port = port if port is not None else free_port()
         self.viewer_port = viewer_port if viewer_port is not None else free_port()
         self.log_path = log
+        self.devices = devices
         self.proc: subprocess.Popen | None = None
 
     @property
@@ -86,7 +89,8 @@ class Server:
         return f"ws://{HOST}:{self.port}"
 
     def start(self) -> Server:
-        args = ["serve", "--sim", "--port", str(self.port), "--viewer-port", str(self.viewer_port)]
+        args = ["serve", *(["--sim"] if self.devices is None else self.devices)]
+        args += ["--port", str(self.port), "--viewer-port", str(self.viewer_port)]
         args += ["--data-dir", str(self.data_dir)]
         self._log = open(self.log_path, "ab")
         self.proc = subprocess.Popen(
