@@ -157,7 +157,10 @@ class AclPort:
 
         self.path, self.timeout_s = path, timeout_s
         try:
-            self._ser = serial.Serial(path, baudrate=baudrate, bytesize=8, parity="N", stopbits=1, timeout=0.02)
+            # write_timeout: a stop is written from the supervisor's event; a wedged port must not hold it.
+            self._ser = serial.Serial(
+                path, baudrate=baudrate, bytesize=8, parity="N", stopbits=1, timeout=0.02, write_timeout=0.2
+            )
         except (serial.SerialException, OSError, ValueError) as exc:
             raise PortGone(f"cannot open the robot's serial port {path}: {exc}") from None
         self._write_lock = threading.Lock()
