@@ -246,14 +246,15 @@ class Runtime:
         return True
 
     def stop(self) -> None:
-        """Stop ticking and tracking; bounded (~1.5 s at worst), safe before, during or after ``start``."""
+        """Stop ticking and tracking, close the devices; bounded (~1.5 s at worst, +0.5 s with a serial
+        robot), safe before, during or after ``start``."""
         with self._lifecycle:
             self._stop.set()
             threads, self._threads = self._threads, []
         for t in threads:
             t.join(timeout=self.STOP_JOIN_S)
         self._tracking.stop()
-        self.hardware.close()  # the serial port, a camera (bounded: the adapter's thread joins in 2 s at worst)
+        self.hardware.close()  # the serial port (its thread ends after the exchange in flight: ≤ 0.5 s), a camera
 
     def predicted_platform(self):
         """``T_camera_platform`` (4, 4) the kinematics expect at the robot's joints now with the
@@ -333,10 +334,10 @@ class Runtime:
             self.hardware.robot.step(dt)
             if frame:
                 self._tracking.frame()
+            # The controller's heartbeat first: a lost one latches fault at this tick (robot_fault).
+            self.supervisor.observe_robot(self.hardware.robot.heartbeat(), self.hardware.robot.fault())
             q, p = self.hardware.robot.joints()
             self.supervisor.observe_joints(q, p)
-            # The controller's heartbeat: a lost one latches fault at this tick (robot_fault).
-            self.supervisor.observe_robot(self.hardware.robot.heartbeat(), self.hardware.robot.fault())
             beat = self.hardware.handles.heartbeat()
             if beat is not None:
                 self.supervisor.observe_handles(*beat)
