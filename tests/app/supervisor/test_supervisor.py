@@ -639,6 +639,32 @@ def test_tele_surgical_keeps_while_the_handles_beat_and_holds_when_they_stop():
     assert rig.sup.audit.entries()[-len(outs)]["event"] == "heartbeat_lost"
 
 
+@pytest.mark.parametrize("mode", [Mode.CALIBRATING, Mode.ACTIVE, Mode.TELE_SURGICAL])
+def test_a_robot_controller_that_reports_a_fault_latches_fault_at_the_next_tick_from_a_moving_mode(mode):
+    rig = Rig().enter(mode)
+    rig.sup.observe_robot(rig.clock.t, None)
+    rig.sup.tick()
+    assert rig.sup.mode is mode  # a fresh heartbeat and no fault: nothing happens
+    rig.sup.observe_robot(rig.clock.t, "the robot's serial port /dev/ttyUSB0 failed")
+    assert rig.sup.mode is mode  # the observation alone does not move the mode ...
+    outs = rig.sup.tick()  # ... the next tick does, before any guard is computed
+    assert rig.sup.mode is Mode.FAULT and outs[0].mode is Mode.FAULT
+    entry = [e for e in rig.sup.audit.entries() if e["event"] == "robot_fault"][-1]
+    assert (entry["from"], entry["to"], entry["actor"]) == (mode.value, "fault", "supervisor")
+    assert entry["reason"] == "robot fault (the robot's serial port /dev/ttyUSB0 failed)"
+    assert rig.sup.alarms[-1].name == "robot_fault" and rig.sup.alarms[-1].priority == "high"
+    assert rig.sup.takeover().accepted is False  # latched: only reset leaves fault
+
+
+def test_no_robot_heartbeat_observed_is_not_judged():
+    rig = Rig()  # a supervisor on its own (the other tests): no robot reports
+    rig.clock.advance(100.0)
+    rig.observe()
+    rig.handles(False)
+    rig.sup.tick()
+    assert rig.sup.mode is Mode.STANDBY and rig.sup.robot_fault() is None
+
+
 def test_releasing_the_handles_holds_in_standby_with_an_alarm():
     rig = Rig().enter(Mode.TELE_SURGICAL)
     rig.handles(False)  # still beating, released
