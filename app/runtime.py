@@ -31,7 +31,7 @@ from datetime import UTC, datetime
 import numpy as np
 
 from app.events import EventHub
-from app.hardware import CAMERA_LATENCY_S, Hardware, make_hardware, simulator_truth
+from app.hardware import CAMERA_LATENCY_S, Hardware, device_config, make_hardware, simulator_truth
 from app.motion.controller import MotionController
 from app.services.audit import AuditStore
 from app.settings import Settings
@@ -77,7 +77,7 @@ class Runtime:
         occluders = tuple(tuple(map(tuple, poly)) for poly in settings.sim_occluders)
         self.hardware: Hardware = make_hardware(
             self.robot, sim=settings.sim, T_a=T_a_true, T_b=T_b_true, clock=self.clock, occluders=occluders,
-            arm_errors=settings.sim_arm_errors,
+            arm_errors=settings.sim_arm_errors, devices=None if settings.sim else device_config(settings),
         )  # fmt: skip
         self.stereo = self.hardware.camera.camera
         self.last_track: TrackedPose | None = None
@@ -89,6 +89,9 @@ class Runtime:
             spec = WorkerSpec(
                 self.robot_description, T_a_true.tolist(), T_b_true.tolist(), self.robot.serial.dof, TRACK_HZ,
                 occluders, settings.sim_arm_errors,
+                # A real camera: the worker opens the source itself and tracks with its calibration.
+                None if settings.sim else settings.camera_source,
+                None if settings.sim else str(settings.stereo_calibration),
             )  # fmt: skip
             self._tracking = TrackingProcess(spec, self._observe_track)
         self.audit_verification = None
@@ -105,6 +108,7 @@ class Runtime:
                 max_calibration_age_s=settings.calibration_max_age_h * 3600.0,
                 max_calibration_error_mm=settings.calibration_max_error_mm,
                 tool_offset_mm=tuple(float(v) for v in self.robot.tool_point),
+                robot_heartbeat_timeout_s=settings.robot_heartbeat_timeout_s,
             ),
             robot=self.robot,
             clock=self.clock,
@@ -211,7 +215,9 @@ class Runtime:
             return self._start_thread(self._stepped_loop, "hybridcal-stepped")
         self._tracking.start(*self.hardware.robot.joints())
         # The renderer's caches for captures (~1 s): in a daemon thread, so a stop need not wait.
-        warm = threading.Thread(target=self.hardware.camera.grab, name="hybridcal-camera-warm-up", daemon=True)
+        # (A real camera is not opened here: its device belongs to the tracking worker until a capture.)
+        warm_up = self.hardware.camera.grab if self.hardware.simulated else lambda: None
+        warm = threading.Thread(target=warm_up, name="hybridcal-camera-warm-up", daemon=True)
         warm.start()
         deadline = time.monotonic() + first_pose_timeout_s
         while not self._first_frame.is_set():
@@ -240,13 +246,15 @@ class Runtime:
         return True
 
     def stop(self) -> None:
-        """Stop ticking and tracking; bounded (~1.5 s at worst), safe before, during or after ``start``."""
+        """Stop ticking and tracking, close the devices; bounded (~1.5 s at worst, +0.5 s with a serial
+        robot), safe before, during or after ``start``."""
         with self._lifecycle:
             self._stop.set()
             threads, self._threads = self._threads, []
         for t in threads:
             t.join(timeout=self.STOP_JOIN_S)
         self._tracking.stop()
+        self.hardware.close()  # the serial port (its thread ends after the exchange in flight: ≤ 0.5 s), a camera
 
     def predicted_platform(self):
         """``T_camera_platform`` (4, 4) the kinematics expect at the robot's joints now with the
@@ -326,6 +334,8 @@ class Runtime:
             self.hardware.robot.step(dt)
             if frame:
                 self._tracking.frame()
+            # The controller's heartbeat first: a lost one latches fault at this tick (robot_fault).
+            self.supervisor.observe_robot(self.hardware.robot.heartbeat(), self.hardware.robot.fault())
             q, p = self.hardware.robot.joints()
             self.supervisor.observe_joints(q, p)
             beat = self.hardware.handles.heartbeat()

@@ -71,15 +71,18 @@ class Server:
         log: Path,
         env: dict[str, str] | None = None,
         database_url: str | None = None,
+        devices: list[str] | None = None,
     ):
         """``env``: variables added to the server's environment (e.g. ``HYBRIDCAL_CLOCK=stepped``);
-        ``database_url``: ``--database-url`` (e.g. PostgreSQL), else the data folder's SQLite file."""
+        ``database_url``: ``--database-url`` (e.g. PostgreSQL), else the data folder's SQLite file;
+        ``devices``: real devices' flags instead of ``--sim`` (``--robot-serial PORT ...``)."""
         self.data_dir = Path(data_dir)
         self.database_url = database_url
         self.env = {**ENV, **(env or {})}
         self.port = port if port is not None else free_port()
         self.viewer_port = viewer_port if viewer_port is not None else free_port()
         self.log_path = log
+        self.devices = devices
         self.proc: subprocess.Popen | None = None
 
     @property
@@ -91,7 +94,8 @@ class Server:
         return f"ws://{HOST}:{self.port}"
 
     def start(self) -> Server:
-        args = ["serve", "--sim", "--port", str(self.port), "--viewer-port", str(self.viewer_port)]
+        args = ["serve", *(["--sim"] if self.devices is None else self.devices)]
+        args += ["--port", str(self.port), "--viewer-port", str(self.viewer_port)]
         args += ["--data-dir", str(self.data_dir)]
         if self.database_url:
             args += ["--database-url", self.database_url]
