@@ -27,6 +27,9 @@ def _settings(args: argparse.Namespace):
         overrides["sim"] = True
     if getattr(args, "sim_arm_errors", None) is not None:
         overrides["sim_arm_errors"] = args.sim_arm_errors
+    for key in ("igtl_port", "igtl_host"):  # serve --igtl-port P [--igtl-host H]: the OpenIGTLink bridge
+        if getattr(args, key, None) is not None:
+            overrides[key] = getattr(args, key)
     if getattr(args, "board", None) is not None:  # serve --board charuco ...: the platform's board
         from calib_core.cli import charuco_from_options
 
@@ -86,6 +89,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         check_port_free(settings.host, settings.port)
         if settings.viewer_port:
             check_port_free(settings.host, settings.viewer_port)
+        if settings.igtl_port:
+            check_port_free(settings.igtl_host, settings.igtl_port)
         if not settings.sim:
             raise HardwareError(
                 "no robot driver is configured: this build drives the simulated robot only (start with --sim)"
@@ -105,6 +110,9 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         f"(OpenAPI: /docs), 3D viewer on http://{settings.host}:{settings.viewer_port}/"
         f"{' (simulated robot and camera)' if settings.sim else ''}\n"
     )
+    if settings.igtl_port is not None:
+        where = f"{settings.igtl_host}:{settings.igtl_port}"
+        sys.stderr.write(f"hybridcal: OpenIGTLink bridge (3D Slicer, PLUS) on {where}\n")
     server: uvicorn.Server | None = None
     app = create_app(settings, stop_requested=lambda: server is not None and server.should_exit)
     config = uvicorn.Config(
@@ -221,6 +229,10 @@ def add_service_commands(sub) -> None:
         "(0: a perfect arm; default 0.1, see docs/motion.md)",
     )
     p.add_argument("--create-tokens", action="store_true", help="print a new token for every role first")
+    p.add_argument(
+        "--igtl-port", type=int, help="OpenIGTLink bridge port for 3D Slicer / PLUS (usually 18944; default: off)"
+    )
+    p.add_argument("--igtl-host", help="OpenIGTLink bridge bind address (default 127.0.0.1)")
     from calib_core.cli import add_charuco_options
 
     add_charuco_options(p, square=True)  # --board charuco --dictionary D --squares-x C --squares-y R ...

@@ -135,7 +135,8 @@ def create_app(settings: Settings | None = None, *, stop_requested: Callable[[],
         app.state.regions, app.state.sessions = regions, sessions
         app.state.capture = CaptureService(sessions, runtime, hub, data_dir=settings.data_dir)
         app.state.tokens = TokenCache(db)
-        viewer = None
+        viewer = igtl = None
+        app.state.igtl = None
         try:
             if settings.viewer_port and not should_stop():
                 from app.viewer import Viewer
@@ -145,6 +146,13 @@ def create_app(settings: Settings | None = None, *, stop_requested: Callable[[],
             # Off the event loop (it waits seconds for the first tracked frame), and abandoned as
             # soon as a stop is requested.
             await asyncio.to_thread(runtime.start, should_stop=should_stop)
+            if settings.igtl_port is not None and not should_stop():  # the OpenIGTLink bridge: off by default
+                from app.igtl import IgtlBridge
+
+                igtl = IgtlBridge(runtime, host=settings.igtl_host, port=settings.igtl_port,
+                                  registrations=registrations, models=models)  # fmt: skip
+                igtl.start()
+                app.state.igtl = igtl
             # Latency, not throughput, is what the safety loop needs from this process: hand the GIL
             # over every 2 ms (default 5) so the tick and the tracking receiver are never queued
             # long behind a request; and move everything built at start-up out of the cyclic
@@ -155,7 +163,8 @@ def create_app(settings: Settings | None = None, *, stop_requested: Callable[[],
             yield
         finally:
             # Each step is bounded, and runs even if the one before failed: the process must end.
-            for step in (runtime.stop, viewer.stop if viewer is not None else None, db.close):
+            for step in (igtl.stop if igtl is not None else None, runtime.stop,
+                         viewer.stop if viewer is not None else None, db.close):  # fmt: skip
                 try:
                     if step is not None:
                         step()

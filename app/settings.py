@@ -47,6 +47,10 @@ class Settings(BaseSettings):
     max_model_bytes: int = 64 * 1024 * 1024  # a bone model's mesh file (POST /models)
     calibration_max_age_h: float = Field(12.0, gt=0)
     calibration_max_error_mm: float = Field(0.5, gt=0)  # mean |t_c − t_m| after calibration
+    # The OpenIGTLink bridge to 3D Slicer / PLUS (app/igtl, docs/slicer.md): off unless a port is
+    # given (18944 is the protocol's usual; 0: one the system picks, the tests'); loopback by default.
+    igtl_port: int | None = Field(None, ge=0, le=65535)
+    igtl_host: str = "127.0.0.1"
 
     @property
     def url(self) -> str:

@@ -15,6 +15,7 @@ from .routes import (
     capture,
     events,
     health,
+    igtl,
     mode,
     models,
     motion,
@@ -45,5 +46,6 @@ for module in (health, mode, calibrations, capture, tracking, regions, audit, vi
 for module in (models, registrations, sim, pointer):  # the registration of the anatomy, and its pointer
     api_router.include_router(module.router)
 api_router.include_router(motion.router)  # tasks and teleoperation
+api_router.include_router(igtl.router)  # the OpenIGTLink bridge (3D Slicer, PLUS)
 
 __all__ = ["api_router"]

@@ -789,6 +789,7 @@ class TaskOut(Out):
     registration_id: str | None
     power_enabled: bool
     created_by: str
+    origin: Literal["rest", "igtl"] = "rest"  # "igtl": proposed from 3D Slicer, waits for a surgeon's start
     created_at: str
     path_camera: list[list[float]] | None = None
 
@@ -839,3 +840,28 @@ class TeleopOut(Out):
     distance_mm: float | None
     constraint: ConstraintOut | None
     seq: int | None
+
+
+class IgtlErrorOut(Out):
+    time: float  # Unix s
+    reason: str
+
+
+class IgtlOut(Out):
+    """``GET /igtl``: the OpenIGTLink bridge (docs/slicer.md). Without ``--igtl-port`` only
+    ``enabled: false`` and the zero counts."""
+
+    enabled: bool
+    host: str | None = None
+    port: int | None = None
+    listening: bool = False
+    client_connected: bool = False
+    client: str | None = None  # host:port of the connected client
+    connections: int = 0
+    sent: int = 0  # messages written to clients
+    received: int = 0  # messages taken (POINT lists)
+    dropped: int = 0  # received messages dropped: unknown type, bad CRC, malformed, refused proposals
+    send_dropped: int = 0  # outgoing messages dropped (oldest first) because the client did not keep up
+    proposals: int = 0  # POINT lists planned as tasks (origin "igtl")
+    queued: int = 0
+    last_error: IgtlErrorOut | None = None

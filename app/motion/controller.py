@@ -176,6 +176,7 @@ class MotionController:
         closed_loop: bool = True,
         name: str = "",
         actor: str,
+        origin: str = "rest",
     ) -> Task:
         """Plan a task (``planned``) or raise why it cannot be: :class:`InputError` (the path,
         a region's margin), :class:`ReachError` (the arm cannot place it), :class:`Conflict` (no
@@ -226,6 +227,7 @@ class MotionController:
                 calibration_id=str(cal.id),
                 registration_id=registration_id,
                 created_by=actor,
+                origin=origin,
             )
             self.tasks[task.id] = task
             self._next_id += 1

@@ -173,6 +173,7 @@ class Task:
     calibration_id: str
     registration_id: str | None  # the registration a model-frame task was placed with
     created_by: str
+    origin: str = "rest"  # who proposed it: "rest" (POST /tasks) or "igtl" (3D Slicer over OpenIGTLink)
     created_at: datetime = field(default_factory=lambda: datetime.now(UTC))
     state: str = "planned"
     phase: str | None = None
@@ -243,6 +244,7 @@ class Task:
             "registration_id": self.registration_id,
             "power_enabled": self.power_enabled,
             "created_by": self.created_by,
+            "origin": self.origin,
             "created_at": self.created_at.isoformat(),
         }
         if path:
