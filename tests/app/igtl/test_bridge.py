@@ -26,6 +26,7 @@ from app.igtl.messages import (
     STATUS_OK,
 )
 from app.runtime import TRACK_HZ
+from app.supervisor.regions import icosphere
 from tests.app.api.service_support import Service, running_service
 
 from .igtl_support import RecordingClient
@@ -182,6 +183,11 @@ def test_a_stalled_or_vanished_client_never_holds_the_ticks_and_the_next_one_is_
     only by ticks, so a tick held by the bridge would stop it. The next client is then served."""
     rt = service.app.state.runtime
     stalled = _raw(service, rcvbuf=4096)
+    # A mesh region of ~110 kB (far from the tool) fills the kernel buffers at once: then the queue fills in seconds.
+    ball = icosphere(rt.supervisor.tool_position() + [0.0, 0.0, 400.0], 5.0, 4)
+    params = {"vertices": ball.vertices.tolist(), "faces": ball.faces.tolist()}
+    big = service.post("/regions", role="surgeon", json={"name": "big", "kind": "mesh", "params": params})
+    assert big.status_code == 201, big.text
     try:
         t0 = rt.clock()
         sent0 = _status(service)["send_dropped"]
@@ -202,6 +208,7 @@ def test_a_stalled_or_vanished_client_never_holds_the_ticks_and_the_next_one_is_
             nxt.stop()
     finally:
         stalled.close()
+        service.delete(f"/regions/{big.json()['id']}")
     # A client that vanishes (its socket closed) is noticed, and the one after it served.
     service.wait_for(lambda: not _status(service)["client_connected"], what="the vanished client noticed")
     after = RecordingClient("127.0.0.1", _status(service)["port"])
@@ -209,3 +216,54 @@ def test_a_stalled_or_vanished_client_never_holds_the_ticks_and_the_next_one_is_
         service.wait_for(lambda: after.latest("TRANSFORM", "ToolTipToCamera"), what="the stream after a vanished one")
     finally:
         after.stop()
+
+
+def test_registration_bone_model_regions_and_mode_follow_their_changes(service, client):
+    """ModelToCamera is the registration GET /registration reports, BoneModel its mesh (model
+    frame), ForbiddenRegions the regions in force (camera frame), RobotMode the mode."""
+    from calib_core.anatomy.paired import transform_points
+
+    stl = service.get("/sim/patient.stl")
+    model = service.post("/models", role="surgeon", params={"filename": "femur.stl"}, content=stl.content).json()
+    plan = service.get("/sim/patient").json()
+    T_true = service.app.state.runtime.hardware.patient.T_camera_model
+    body = {
+        "model_fiducials": plan["fiducials_model"],
+        "measured_fiducials": transform_points(T_true, np.asarray(plan["fiducials_model"], float)).tolist(),
+        "model_id": model["id"],
+    }
+    reg = service.post("/registrations", role="surgeon", json=body).json()
+    assert service.post(f"/registrations/{reg['id']}/accept", role="surgeon").status_code == 200
+    T = np.array(service.get("/registration").json()["T_camera_model"])
+    got = service.wait_for(lambda: client.latest("TRANSFORM", "ModelToCamera"), what="ModelToCamera")
+    np.testing.assert_allclose(got.matrix, T, atol=1e-3)
+    mesh = service.get(f"/models/{model['id']}/mesh").json()
+    bone = service.wait_for(
+        lambda: (b := client.latest("POLYDATA", "BoneModel")) and len(b.points) and b, what="the bone model"
+    )
+    np.testing.assert_allclose(bone.points, mesh["vertices"], atol=1e-3)  # model frame, float32
+    np.testing.assert_array_equal(bone.triangles(), mesh["faces"])
+    # A region: its mesh arrives, on the sphere (camera frame).
+    centre = (T[:3, 3] + [0.0, 0.0, -80.0]).tolist()
+    region = {"name": "artery", "kind": "sphere", "frame": "camera", "params": {"centre": centre, "radius": 6.0}}
+    n = len(client.messages("POLYDATA", "ForbiddenRegions"))
+    created = service.post("/regions", role="surgeon", json=region)
+    assert created.status_code == 201, created.text
+    regions = service.wait_for(
+        lambda: (
+            len(client.messages("POLYDATA", "ForbiddenRegions")) > n and client.latest("POLYDATA", "ForbiddenRegions")
+        ),
+        what="the regions' new mesh",
+    )
+    np.testing.assert_allclose(np.linalg.norm(regions.points - centre, axis=1), 6.0, atol=1e-3)
+    service.delete(f"/regions/{created.json()['id']}")
+    # The mode: an e-stop is a PANIC status with its reason, the STRING says the mode.
+    assert service.post("/mode/estop", role="observer", json={"reason": "igtl test"}).status_code == 200
+    try:
+        panic = service.wait_for(
+            lambda: (s := client.latest("STATUS", "RobotMode")) and s.code == 3 and s, what="the fault's status"
+        )
+        assert panic.error_name == "fault" and client.latest("STRING", "RobotMode").string.startswith("fault")
+    finally:
+        service.restore()
+        service.post(f"/registrations/{reg['id']}/reject", role="surgeon")
