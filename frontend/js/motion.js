@@ -255,6 +255,10 @@ function renderTask() {
   if (!t) return;
   setText($("#task-id"), `${t.id}${t.name ? ` · ${t.name}` : ""} · ${t.segments ?? "?"} segment(s), ${fmtMm(t.length_mm, 1)} mm` +
     `${t.created_by ? ` · by ${t.created_by}` : ""}`);
+  // A proposal from 3D Slicer (OpenIGTLink POINT list, docs/slicer.md): planned only, it runs when a surgeon starts it here.
+  const fromSlicer = t.origin === "igtl";
+  $("#task-origin-row").hidden = !fromSlicer;
+  setText($("#task-origin"), fromSlicer ? `proposed from 3D Slicer${t.state === "planned" ? ": check the path, then Start" : ""}` : "");
   const state = $("#task-state");
   setText(state, `${t.state}${t.phase ? ` · ${t.phase}` : ""}${t.segments > 1 ? ` (segment ${(t.segment ?? 0) + 1} of ${t.segments})` : ""}` +
     `${t.reason ? ` — ${t.reason}` : ""}`);

@@ -20,10 +20,13 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 from playwright.sync_api import TimeoutError as PlaywrightTimeoutError
+from pyigtl import PointMessage
 
 from app.motion.tasks import TRACE_SAMPLES
 from calib_core.formats import default_robot, default_robot_description
 from calib_core.simulate import SimulationConfig, simulate
+from tests.app.igtl.igtl_support import RecordingClient
+from tests.e2e.process.process_support import free_port
 
 from .browser_support import LiveService, shot, start_service, wait_tracking_settled
 
@@ -54,7 +57,11 @@ def put_calibration_in_force(svc: LiveService) -> None:
 def stepped_service(browser, tmp_path_factory) -> Iterator[LiveService]:
     """``serve --sim`` on the stepped clock, with a calibration in force (technician over REST)."""
     data_dir = tmp_path_factory.mktemp("motion-service")
-    svc = start_service(data_dir, log=data_dir / "server.log", env=STEPPED_ENV)
+    igtl_port = free_port()  # the OpenIGTLink bridge too: a proposal from 3D Slicer shows in the motion tab
+    svc = start_service(
+        data_dir, log=data_dir / "server.log", env=STEPPED_ENV | {"HYBRIDCAL_IGTL_PORT": str(igtl_port)}
+    )
+    svc.igtl_port = igtl_port
     try:
         put_calibration_in_force(svc)
         yield svc
@@ -313,3 +320,27 @@ def test_teleoperation_moves_while_the_deadman_is_held_and_holds_when_released(
     print(f"teleop: commanded x {x0:.2f} -> {x1:.2f} mm; while held {rate:.0f} Hz ({n1 - n0} messages); {sent}")
     _standby(svc)
     assert not _real_errors(console_errors), console_errors
+
+
+def test_a_point_list_from_3d_slicer_shows_as_a_proposal_the_surgeon_starts(stepped_service, page, expect):
+    """A POINT list over OpenIGTLink (as Slicer's markups send it) is planned, not run: the motion
+    tab shows it as proposed from 3D Slicer, for the surgeon to check and start."""
+    svc = stepped_service
+    _standby(svc)
+    _sign_in(page, svc, "surgeon", expect)
+    page.click(".tab[data-tab='motion']")
+    with svc.api("observer") as api:
+        tool = np.array(api.get("/tool").json()["position_mm"])
+    client = RecordingClient("127.0.0.1", svc.igtl_port)
+    try:
+        path = np.array([tool + [0.0, 2.0, 0.0], tool + [4.0, 2.0, 0.0]])
+        client.send_message(PointMessage(positions=path, device_name="SlicerPath"), wait=False)
+        expect(page.locator("#task-origin")).to_contain_text("proposed from 3D Slicer: check the path, then Start")
+        expect(page.locator("#task-id")).to_contain_text("3D Slicer: SlicerPath")
+        expect(page.locator("#task-state")).to_contain_text("planned")
+    finally:
+        client.stop()
+        with svc.api("surgeon") as api:
+            for t in api.get("/tasks").json()["tasks"]:
+                if t["state"] == "planned":
+                    api.post(f"/tasks/{t['id']}/abort")
