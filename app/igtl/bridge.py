@@ -292,11 +292,13 @@ class IgtlBridge:
 
     def _tool_in(self, frame: str) -> np.ndarray:
         """The tracked tool now (3,) in ``frame`` (mm): a single target's path starts there."""
-        p = self.rt.supervisor.tool_position()
-        if p is None:
-            raise ValueError("a single target needs the tool tracked (the path starts at the tool): none is")
+        sup = self.rt.supervisor
+        T_tracked = self.rt.tracked_pose(max_age_s=sup.config.max_pose_age_s)
+        if T_tracked is None:
+            raise ValueError("a single target needs the tool tracked now (the path starts at the tool): it is not")
+        p = T_tracked[:3, :3] @ np.asarray(self.rt.robot.tool_point, float) + T_tracked[:3, 3]
         if frame == "model":
-            reg = self.rt.supervisor.registration
+            reg = sup.registration
             if reg is None:
                 raise ValueError("a model-frame target needs a registration of the anatomy in force")
             T = reg.T_camera_model

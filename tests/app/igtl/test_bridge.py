@@ -74,7 +74,12 @@ def test_transforms_arrive_at_the_tracking_rate_with_the_values_the_api_reports(
     tip = client.latest("TRANSFORM", "ToolTipToCamera").matrix
     tool = np.array(service.get("/tool").json()["position_mm"])
     assert np.linalg.norm(tip[:3, 3] - tool) < 0.2, (tip[:3, 3], tool)
-    platform = client.latest("TRANSFORM", "PlatformToCamera").matrix
+    # The same frame's platform (same capture timestamp) has the tip's axes.
+    stamp = client.latest("TRANSFORM", "ToolTipToCamera").timestamp
+    platform = service.wait_for(
+        lambda: next((m for m in client.messages("TRANSFORM", "PlatformToCamera") if m.timestamp == stamp), None),
+        what="the platform of the tip's frame",
+    ).matrix
     np.testing.assert_allclose(platform[:3, :3], tip[:3, :3], atol=1e-6)
     assert client.latest("STATUS", "ToolTipToCamera").code == STATUS_OK
     # No calibration in force yet: SerialBaseToCamera's status says so; once one is, T_a arrives.
