@@ -9,12 +9,12 @@ tick comes) are measured; three phases of ``--seconds`` each:
 
 1. no client connected;
 2. a reading client: pyigtl's own ``OpenIGTLinkClient`` (the tests' ``RecordingClient``), counting
-   ``ToolTipToCamera`` transforms against the frames the tracking delivered in the window;
-3. a slow client: a raw socket with a 4 kB receive buffer that reads 64 bytes every 0.5 s (a
-   client that reads nothing at all is disconnected after 5 s; this one stays connected), measured
-   once the kernel's buffers are full and the bridge's queue drops its oldest messages (no region
-   is added to fill them faster: a large mesh region costs the tick its clearance computation,
-   which is not the bridge's cost).
+   ``ToolTipToCamera`` transforms per second against the tracking's rate (``GET /tracking``);
+3. a slow client: a raw socket with a 4 kB receive buffer that reads 2 kB every 0.5 s (4 kB/s,
+   a third of the stream; a client that reads nothing at all is disconnected after 5 s, this one
+   stays connected), measured once the kernel's buffers are full and the bridge's queue drops its
+   oldest messages (no region is added to fill them faster: a large mesh region costs the tick its
+   clearance computation, which is not the bridge's cost).
 
     python benchmarks/bench_igtl.py [--quick] [--seconds S] [--output DIR]
 
@@ -112,10 +112,10 @@ def main(argv: list[str] | None = None) -> int:
         slow.connect((HOST, port))
         stop_reading = threading.Event()
 
-        def trickle() -> None:  # 64 bytes every 0.5 s: too slow for the stream, never "stalled" (5 s)
+        def trickle() -> None:  # 2 kB every 0.5 s: a third of the stream, never "stalled" (5 s)
             while not stop_reading.wait(0.5):
                 try:
-                    slow.recv(64)
+                    slow.recv(2048)
                 except OSError:
                     return
 
