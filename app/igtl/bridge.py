@@ -134,23 +134,24 @@ class IgtlBridge:
                 c = self._client
                 if c is not None:
                     sel.modify(c.sock, selectors.EVENT_READ | (selectors.EVENT_WRITE if c.out or c.partial else 0))
-                for key, _ in sel.select(IDLE_POLL_S if c is None else POLL_S):
-                    if key.fileobj is self._listener:
-                        self._accept(sel)
-                    elif self._client is not None and key.fileobj is self._client.sock:
-                        self._read(sel)
-                if self._client is None:
-                    continue
                 try:
+                    for key, _ in sel.select(IDLE_POLL_S if c is None else POLL_S):
+                        if key.fileobj is self._listener:
+                            self._accept(sel)
+                        elif self._client is not None and key.fileobj is self._client.sock:
+                            self._read(sel)
+                    if self._client is None:
+                        continue
                     self._send_frame()
                     now = time.monotonic()
                     if now >= next_slow:
                         next_slow = now + SLOW_STATE_S
                         self._send_slow_state()
-                except Exception as exc:  # a bug here must not end the bridge (nor reach the tick)
-                    log.exception("OpenIGTLink: building a message failed")
-                    self._error(f"building a message failed: {exc}")
-                self._write(sel)
+                    self._write(sel)
+                except Exception as exc:  # a bug must not end the bridge (nor ever reach the tick): drop the client
+                    log.exception("OpenIGTLink bridge: unexpected error (the client is disconnected)")
+                    self._error(f"unexpected error: {exc}")
+                    self._drop_client(sel)
         finally:
             sel.close()
 

@@ -110,6 +110,15 @@ def text_message(name: str, text: str, *, timestamp: float | None = None) -> Tex
     return TextMessage(text, timestamp=timestamp, device_name=check_device_name(name))
 
 
+class TrianglesMessage(PolyDataMessage):
+    """``POLYDATA`` of triangles only: its cell count is the array's length / 4 (pyigtl counts cells
+    in a Python loop over the whole array: ~1 s for a million-triangle bone, holding the GIL)."""
+
+    @staticmethod
+    def _get_number_of_cells(array_list) -> int:
+        return len(array_list) // 4
+
+
 def polydata_message(name: str, vertices: np.ndarray, faces: np.ndarray, *, timestamp: float | None = None):
     """``POLYDATA`` of a triangle mesh: ``vertices`` (V, 3) mm, ``faces`` (F, 3) indices. Empty
     (no points) clears the model in Slicer. Only points and polygons: pyigtl packs vertices in
@@ -117,7 +126,7 @@ def polydata_message(name: str, vertices: np.ndarray, faces: np.ndarray, *, time
     V = np.asarray(vertices, dtype=np.float32).reshape(-1, 3)
     F = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     cells = np.hstack([np.full((len(F), 1), 3), F]).astype(np.uint32).ravel()  # VTK cell array: n, i, j, k
-    return PolyDataMessage(points=V, polygons=cells if len(F) else None, timestamp=timestamp,
+    return TrianglesMessage(points=V, polygons=cells if len(F) else None, timestamp=timestamp,
                            device_name=check_device_name(name))  # fmt: skip
 
 

@@ -71,11 +71,12 @@ def test_transforms_arrive_at_the_tracking_rate_with_the_values_the_api_reports(
     assert 0.75 * expected <= n1 - n0 <= 1.1 * expected + 1, (n1 - n0, expected)
     # The robot stands: the last transform is the tracked tool GET /tool reports (mm, camera frame),
     # within the tracking's frame-to-frame noise.
-    tip = client.latest("TRANSFORM", "ToolTipToCamera").matrix
+    tip_message = client.latest("TRANSFORM", "ToolTipToCamera")
+    tip = tip_message.matrix
     tool = np.array(service.get("/tool").json()["position_mm"])
     assert np.linalg.norm(tip[:3, 3] - tool) < 0.2, (tip[:3, 3], tool)
     # The same frame's platform (same capture timestamp) has the tip's axes.
-    stamp = client.latest("TRANSFORM", "ToolTipToCamera").timestamp
+    stamp = tip_message.timestamp
     platform = service.wait_for(
         lambda: next((m for m in client.messages("TRANSFORM", "PlatformToCamera") if m.timestamp == stamp), None),
         what="the platform of the tip's frame",
