@@ -28,6 +28,9 @@ def _settings(args: argparse.Namespace):
         overrides["sim"] = True
     if getattr(args, "sim_arm_errors", None) is not None:
         overrides["sim_arm_errors"] = args.sim_arm_errors
+    for key in ("igtl_port", "igtl_host"):  # serve --igtl-port P [--igtl-host H]: the OpenIGTLink bridge
+        if getattr(args, key, None) is not None:
+            overrides[key] = getattr(args, key)
     if getattr(args, "board", None) is not None:  # serve --board charuco ...: the platform's board
         from calib_core.cli import charuco_from_options
 
@@ -87,6 +90,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         check_port_free(settings.host, settings.port)
         if settings.viewer_port:
             check_port_free(settings.host, settings.viewer_port)
+        if settings.igtl_port:
+            check_port_free(settings.igtl_host, settings.igtl_port)
         if not settings.sim:  # the devices, before anything starts: one line naming what is missing
             from app.hardware import probe_devices
 
@@ -110,6 +115,9 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         f"(OpenAPI: /docs), 3D viewer on http://{settings.host}:{settings.viewer_port}/"
         f"{' (simulated robot and camera)' if settings.sim else f' (robot on {settings.robot_serial})'}\n"
     )
+    if settings.igtl_port is not None:
+        where = f"{settings.igtl_host}:{settings.igtl_port}"
+        sys.stderr.write(f"hybridcal: OpenIGTLink bridge (3D Slicer, PLUS) on {where}\n")
     server: uvicorn.Server | None = None
     app = create_app(settings, stop_requested=lambda: server is not None and server.should_exit)
     config = uvicorn.Config(
@@ -240,6 +248,10 @@ def add_service_commands(sub) -> None:
     )
     p.add_argument("--stereo", dest="stereo_calibration", metavar="FILE", help="the camera's stereo calibration")
     p.add_argument("--create-tokens", action="store_true", help="print a new token for every role first")
+    p.add_argument(
+        "--igtl-port", type=int, help="OpenIGTLink bridge port for 3D Slicer / PLUS (usually 18944; default: off)"
+    )
+    p.add_argument("--igtl-host", help="OpenIGTLink bridge bind address (default 127.0.0.1)")
     from calib_core.cli import add_charuco_options
 
     add_charuco_options(p, square=True)  # --board charuco --dictionary D --squares-x C --squares-y R ...

@@ -56,6 +56,10 @@ class Settings(BaseSettings):
     camera_source: str | None = None
     stereo_calibration: Path | None = None
     robot_heartbeat_timeout_s: float = Field(1.0, gt=0, le=10)  # the controller silent longer: fault
+    # The OpenIGTLink bridge to 3D Slicer / PLUS (app/igtl, docs/slicer.md): off unless a port is
+    # given (18944 is the protocol's usual; 0: one the system picks, the tests'); loopback by default.
+    igtl_port: int | None = Field(None, ge=0, le=65535)
+    igtl_host: str = "127.0.0.1"
 
     @property
     def url(self) -> str:
