@@ -77,6 +77,14 @@ def authenticate(db: Database, token: str) -> Principal | None:
         return None if row is None else Principal(row.id, row.role, row.label)
 
 
+def authenticate_id(db: Database, token_id: int) -> Principal | None:
+    """The principal of token ``token_id`` if it is still valid (unrevoked), else None: what a
+    ticket or a viewer session derived from it checks on each use."""
+    with db.session() as s:
+        row = s.scalar(select(ApiToken).where(ApiToken.id == token_id, ApiToken.revoked.is_(False)))
+        return None if row is None else Principal(row.id, row.role, row.label)
+
+
 class TokenCache:
     """Valid tokens seen in the last ``ttl_s`` seconds, so a request costs a dict lookup instead of
     a database query (~0.5 ms on SQLite). A revoked token stops working within ``ttl_s``; unknown

@@ -85,7 +85,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     try:
         check_port_free(settings.host, settings.port)
         if settings.viewer_port:
-            check_port_free(settings.host, settings.viewer_port)
+            check_port_free("127.0.0.1", settings.viewer_port)  # viser binds loopback only (/viewer/ proxies it)
         if not settings.sim:
             raise HardwareError(
                 "no robot driver is configured: this build drives the simulated robot only (start with --sim)"
@@ -102,7 +102,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         db.close()
     sys.stderr.write(
         f"hybridcal: dashboard and API on http://{settings.host}:{settings.port}/ "
-        f"(OpenAPI: /docs), 3D viewer on http://{settings.host}:{settings.viewer_port}/"
+        f"(OpenAPI: /docs), 3D viewer on http://{settings.host}:{settings.port}/viewer/ "
+        f"(viser on 127.0.0.1:{settings.viewer_port}, behind the service's tokens)"
         f"{' (simulated robot and camera)' if settings.sim else ''}\n"
     )
     server: uvicorn.Server | None = None

@@ -30,7 +30,7 @@ from starlette.routing import Match
 
 from app.api import api_router
 from app.api.routes import models as models_routes
-from app.auth import TokenCache
+from app.auth import TokenCache, authenticate_id
 from app.db import open_database
 from app.errors import ERROR_TABLE, STATUS_CODES, Unauthorized, http_error
 from app.events import EventHub
@@ -42,6 +42,9 @@ from app.services.regions import RegionService
 from app.services.registrations import RegistrationService
 from app.services.sessions import SessionService
 from app.settings import Settings
+from app.tickets import TicketStore, ViewerSessions
+from app.viewer.proxy import UPSTREAM_HOST
+from app.viewer.proxy import router as viewer_proxy
 
 log = logging.getLogger("hybridcal")
 
@@ -135,12 +138,16 @@ def create_app(settings: Settings | None = None, *, stop_requested: Callable[[],
         app.state.regions, app.state.sessions = regions, sessions
         app.state.capture = CaptureService(sessions, runtime, hub, data_dir=settings.data_dir)
         app.state.tokens = TokenCache(db)
+        # Tickets and viewer cookies re-check their token in the database on each use (revoked: refused).
+        app.state.tickets = TicketStore(lambda token_id: authenticate_id(db, token_id))
+        app.state.viewer_sessions = ViewerSessions(app.state.tickets.check)
         viewer = None
         try:
             if settings.viewer_port and not should_stop():
                 from app.viewer import Viewer
 
-                viewer = Viewer(runtime, settings.host, settings.viewer_port)
+                # Loopback only, whatever --host says: browsers reach it through /viewer/ (contract §11).
+                viewer = Viewer(runtime, UPSTREAM_HOST, settings.viewer_port)
             app.state.viewer = viewer
             # Off the event loop (it waits seconds for the first tracked frame), and abandoned as
             # soon as a stop is requested.
@@ -172,6 +179,7 @@ def create_app(settings: Settings | None = None, *, stop_requested: Callable[[],
     app.state.hub = EventHub()
 
     app.include_router(api_router)
+    app.include_router(viewer_proxy)  # /viewer/: the 3D viewer behind the service's authentication
 
     def _error(status: int, detail, code: str, error: str | None = None, headers: dict | None = None):
         body = {"detail": detail, "code": code} | ({"error": error} if error else {})

@@ -22,6 +22,7 @@ from .routes import (
     regions,
     registrations,
     sim,
+    tickets,
     tracking,
     viewer,
 )
@@ -45,5 +46,6 @@ for module in (health, mode, calibrations, capture, tracking, regions, audit, vi
 for module in (models, registrations, sim, pointer):  # the registration of the anatomy, and its pointer
     api_router.include_router(module.router)
 api_router.include_router(motion.router)  # tasks and teleoperation
+api_router.include_router(tickets.router)  # single-use tickets for WebSockets and the viewer's iframes
 
 __all__ = ["api_router"]

@@ -22,6 +22,7 @@ from app.services.regions import RegionService
 from app.services.registrations import RegistrationService
 from app.services.sessions import SessionService
 from app.settings import Settings
+from app.tickets import TicketStore
 from app.viewer import Viewer
 
 
@@ -40,6 +41,19 @@ async def principal_of(tokens: TokenCache, token: str) -> Principal | None:
     if not token:
         return None
     return tokens.cached(token) or await run_in_threadpool(tokens.authenticate, token)
+
+
+async def connection_principal(conn: HTTPConnection, purpose: str) -> Principal | None:
+    """Who opens a WebSocket (or loads the viewer's page): the bearer token (header, or ``?token=``
+    on a WebSocket), else a single-use ``?ticket=`` for ``purpose`` (consumed here); None if
+    neither is valid. A ticket's redemption checks its token in the database (in the thread pool)."""
+    token = bearer_token(conn)
+    if token:
+        return await principal_of(conn.app.state.tokens, token)
+    ticket = conn.query_params.get("ticket", "")
+    if not ticket:
+        return None
+    return await run_in_threadpool(conn.app.state.tickets.redeem, ticket, purpose)
 
 
 def require(action: str):
@@ -95,6 +109,7 @@ AuditDep = Annotated[AuditStore, Depends(_app_state("audit"))]
 HubDep = Annotated[EventHub, Depends(_app_state("hub"))]
 SettingsDep = Annotated[Settings, Depends(_app_state("settings"))]
 ViewerDep = Annotated[Viewer | None, Depends(_app_state("viewer"))]
+TicketsDep = Annotated[TicketStore, Depends(_app_state("tickets"))]
 
 
 CanPoint = Annotated[Principal, Depends(require("pointer"))]

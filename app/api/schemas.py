@@ -539,6 +539,7 @@ class ViewerOut(Out):
     port: int | None  # None: the service runs without a viewer
     selection: str | None
     registration: str | None = None  # the label of the registration the scene shows
+    path: str | None = None  # where the service proxies the viewer ("/viewer/"; None without one)
 
 
 class ViewerRegistrationIn(Strict):
@@ -839,3 +840,18 @@ class TeleopOut(Out):
     distance_mm: float | None
     constraint: ConstraintOut | None
     seq: int | None
+
+
+# ---------------------------------------------------------------------------------- tickets
+class TicketIn(Strict):
+    """What the ticket opens: the event stream (``/events?ticket=``) or the 3D viewer's page
+    (``/viewer/?ticket=``)."""
+
+    purpose: Literal["events", "viewer"]
+
+
+class TicketOut(Out):
+    ticket: str  # single use, in the URL of one WebSocket or one iframe load
+    purpose: Literal["events", "viewer"]
+    expires_at: str  # ISO 8601, UTC
+    expires_in_s: float

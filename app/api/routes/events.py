@@ -8,7 +8,7 @@ import json
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from pydantic import ValidationError
 
-from app.api.deps import bearer_token, principal_of
+from app.api.deps import connection_principal
 from app.api.schemas import TeleopIn
 from app.errors import ServiceError
 from calib_core.errors import HybridCalError
@@ -18,8 +18,10 @@ router = APIRouter(tags=["events"])
 
 @router.websocket("/events")
 async def events(ws: WebSocket):
-    """Live events. Authenticate with ``Authorization: Bearer`` or ``?token=`` (browsers cannot set
-    headers on a WebSocket). The first message is ``hello`` with the current mode; a client too
+    """Live events. Authenticate with ``Authorization: Bearer``, a single-use ``?ticket=`` from
+    ``POST /tickets`` (purpose ``events``: what the dashboard uses, as browsers cannot set headers on
+    a WebSocket and a token in a URL lands in proxies' access logs) or ``?token=`` (kept for
+    existing clients). The first message is ``hello`` with the current mode; a client too
     slow to keep up is told how many messages it lost (``dropped``).
 
     The handler ends as soon as the client goes away or the server shuts down (uvicorn then
@@ -28,7 +30,7 @@ async def events(ws: WebSocket):
     wait itself stays one ``queue.get()``: an event is one hop of the event loop from its
     publisher (waiting on two futures at once took three, and under a request flood the e-stop's
     event then arrived ~130 ms late instead of ~15 ms)."""
-    principal = await principal_of(ws.app.state.tokens, bearer_token(ws))
+    principal = await connection_principal(ws, "events")
     if principal is None:
         await ws.close(code=4401, reason="missing or invalid token")
         return

@@ -10,6 +10,7 @@ from app.api.deps import CanRead, CanView, ModelsDep, RegistrationsDep, Sessions
 from app.api.schemas import SelectionIn, SelectionOut, ViewerOut, ViewerRegistrationIn, ViewerRegistrationOut
 from app.errors import ViewerUnavailable
 from app.services.inspection import pose_corners
+from app.viewer.proxy import PATH
 from calib_core.errors import InputError
 
 router = APIRouter(prefix="/viewer", tags=["viewer"])
@@ -17,10 +18,12 @@ router = APIRouter(prefix="/viewer", tags=["viewer"])
 
 @router.get("")
 def viewer_info(viewer: ViewerDep, _: CanRead) -> ViewerOut:
-    """Where the 3D scene is served (``port`` None: the service runs without a viewer)."""
+    """Where the 3D scene is served: ``path`` on this service (``/viewer/``, with a ticket or the
+    bearer header), ``port`` the loopback viser server behind it (both None: no viewer)."""
     if viewer is None:
-        return ViewerOut(port=None, selection=None, registration=None)
-    return ViewerOut(port=viewer.port, selection=viewer.selection, registration=viewer.registration)
+        return ViewerOut(port=None, selection=None, registration=None, path=None)
+    # The port is viser's loopback one; browsers load the scene from ``path`` (behind the tokens).
+    return ViewerOut(port=viewer.port, selection=viewer.selection, registration=viewer.registration, path=PATH)
 
 
 def _require(viewer):
