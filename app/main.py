@@ -43,7 +43,7 @@ from app.services.registrations import RegistrationService
 from app.services.sessions import SessionService
 from app.settings import Settings
 from app.tickets import TicketStore, ViewerSessions
-from app.viewer.proxy import UPSTREAM_HOST
+from app.viewer import UPSTREAM_HOST
 from app.viewer.proxy import router as viewer_proxy
 
 log = logging.getLogger("hybridcal")

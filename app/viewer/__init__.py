@@ -3,4 +3,7 @@ computes what it draws."""
 
 from .scene import PortInUse, SceneHandles, Viewer, check_port_free
 
-__all__ = ["PortInUse", "SceneHandles", "Viewer", "check_port_free"]
+PROXY_PATH = "/viewer/"  # where the service serves the scene to browsers (app/viewer/proxy.py)
+UPSTREAM_HOST = "127.0.0.1"  # where viser listens, whatever --host says: nothing reaches it but the proxy
+
+__all__ = ["PROXY_PATH", "UPSTREAM_HOST", "PortInUse", "SceneHandles", "Viewer", "check_port_free"]

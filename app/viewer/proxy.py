@@ -47,11 +47,10 @@ from app.api.deps import bearer_token, connection_principal
 from app.auth import PERMISSIONS, Principal
 from app.errors import Forbidden, Unauthorized, ViewerUnavailable
 from app.tickets import ViewerSessions
+from app.viewer import UPSTREAM_HOST
 
 log = logging.getLogger("hybridcal.viewer")
 
-PATH = "/viewer/"  # where the service serves the viewer (GET /api/v1/viewer reports it)
-UPSTREAM_HOST = "127.0.0.1"  # viser binds here, whatever --host says
 RECHECK_S = 5.0  # an open viewer re-checks its token this often (the token cache's own 5 s)
 UPSTREAM_TIMEOUT_S = 10.0
 
@@ -228,14 +227,14 @@ async def viewer_ws(ws: WebSocket) -> None:
             max_size=None,  # viser's own limit (50 MB) applies on its side
             proxy=None,
             open_timeout=UPSTREAM_TIMEOUT_S,
+            close_timeout=1.0,  # viser answers a close at once; a stuck one must not hold the handler
         )
     except (OSError, TimeoutError, websockets.exceptions.WebSocketException) as exc:
         log.warning("viewer: the loopback viser server refused the connection (%s)", exc)
         await ws.close(code=1011, reason="the 3D viewer does not answer")
         return
     await ws.accept(subprotocol=upstream.subprotocol)
-    dropped: Counter[str] = Counter()
-    relay = _Relay(ws, upstream, principal, dropped)
+    relay = _Relay(ws, upstream, principal, Counter())
     tasks = [
         asyncio.ensure_future(relay.to_viser()),
         asyncio.ensure_future(relay.to_browser()),
@@ -244,17 +243,43 @@ async def viewer_ws(ws: WebSocket) -> None:
     try:
         await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
     finally:
-        for t in tasks:
-            t.cancel()
-        await asyncio.gather(*tasks, return_exceptions=True)
-        await upstream.close()
-        code, reason = relay.close_with
+        # In a task of its own, shielded: a handler cancelled (the server's shutdown) still closes
+        # its connection to viser, and says what it dropped.
+        await asyncio.shield(asyncio.ensure_future(_end(ws, upstream, relay, tasks)))
+
+
+async def _end(ws: WebSocket, upstream, relay: _Relay, tasks: list[asyncio.Future]) -> None:
+    for t in tasks:
+        t.cancel()
+    await asyncio.gather(*tasks, return_exceptions=True)
+    await _close(upstream)
+    code, reason = relay.close_with
+    try:
+        await ws.close(code=code, reason=reason)
+    except (RuntimeError, OSError):  # already closed by the browser (uvicorn: ClientDisconnected)
+        pass
+    if relay.dropped:
+        log.warning("viewer: %s's connection ended; dropped messages: %s", relay.principal.actor, dict(relay.dropped))
+
+
+async def _close(upstream) -> None:
+    """Close the connection to viser, reading (and discarding) what it still sends meanwhile: in
+    tele_surgical it sends 30 frames a second, and a connection nobody reads stops reading its
+    socket once its queue is full — viser's answer to the close would then never be seen."""
+    import websockets
+
+    async def drain() -> None:
         try:
-            await ws.close(code=code, reason=reason)
-        except RuntimeError:  # already closed by the browser
+            async for _ in upstream:
+                pass
+        except websockets.exceptions.ConnectionClosed:
             pass
-        if dropped:
-            log.warning("viewer: %s's connection ended; dropped messages: %s", principal.actor, dict(dropped))
+
+    reader = asyncio.ensure_future(drain())
+    try:
+        await upstream.close()
+    finally:
+        reader.cancel()
 
 
 class _Relay:
@@ -266,6 +291,8 @@ class _Relay:
 
     async def to_viser(self) -> None:
         """Browser → viser, what the principal's role may send."""
+        import websockets
+
         try:
             while True:
                 message = await self.ws.receive()
@@ -282,7 +309,7 @@ class _Relay:
                 if not self.dropped[kind]:
                     log.warning("viewer: dropped a message from %s: %s", self.principal.actor, why)
                 self.dropped[kind] += 1
-        except (WebSocketDisconnect, RuntimeError):
+        except (WebSocketDisconnect, RuntimeError, OSError, websockets.exceptions.ConnectionClosed):
             return
 
     async def to_browser(self) -> None:
@@ -298,7 +325,7 @@ class _Relay:
                     await self.ws.send_text(data)
         except websockets.exceptions.ConnectionClosed:
             pass
-        except (WebSocketDisconnect, RuntimeError):
+        except (WebSocketDisconnect, RuntimeError, OSError):  # the browser left
             return
         rcvd = self.upstream.close_rcvd
         if rcvd is not None and rcvd.code in (1000, 1001, 1002):

@@ -10,7 +10,7 @@ from app.api.deps import CanRead, CanView, ModelsDep, RegistrationsDep, Sessions
 from app.api.schemas import SelectionIn, SelectionOut, ViewerOut, ViewerRegistrationIn, ViewerRegistrationOut
 from app.errors import ViewerUnavailable
 from app.services.inspection import pose_corners
-from app.viewer.proxy import PATH
+from app.viewer import PROXY_PATH
 from calib_core.errors import InputError
 
 router = APIRouter(prefix="/viewer", tags=["viewer"])
@@ -23,7 +23,7 @@ def viewer_info(viewer: ViewerDep, _: CanRead) -> ViewerOut:
     if viewer is None:
         return ViewerOut(port=None, selection=None, registration=None, path=None)
     # The port is viser's loopback one; browsers load the scene from ``path`` (behind the tokens).
-    return ViewerOut(port=viewer.port, selection=viewer.selection, registration=viewer.registration, path=PATH)
+    return ViewerOut(port=viewer.port, selection=viewer.selection, registration=viewer.registration, path=PROXY_PATH)
 
 
 def _require(viewer):
