@@ -176,6 +176,8 @@ MUTATIONS: dict[tuple[str, str], Mutation] = {
     ("POST", "/tasks/{task_id}/abort"): Mutation("tasks", "POST", 404, lambda s: "/tasks/999999/abort"),
     ("POST", "/teleop"): Mutation("takeover", "POST", 409, lambda s: "/teleop", {"seq": 0, "deadman": False}),
     ("PUT", "/teleop/scale"): Mutation("takeover", "PUT", 409, lambda s: "/teleop/scale", {"scale": 0.5}),
+    # A ticket opens what its token may read (the event stream, the viewer's page): any role.
+    ("POST", "/tickets"): Mutation("read", "POST", 201, lambda s: "/tickets", {"purpose": "events"}),
 }
 ADMIN_GETS = {"/sim/truth": "sim_truth"}  # GETs that need more than "read": their action
 
@@ -226,8 +228,8 @@ def test_every_mutating_route_is_in_the_matrix_and_every_action_is_exercised(svc
     assert routes == set(MUTATIONS), f"unmapped: {routes - set(MUTATIONS)}, stale: {set(MUTATIONS) - routes}"
     actions = {m.action for m in MUTATIONS.values()}
     assert actions <= set(PERMISSIONS)
-    # "read" and "sim_truth" (GET /sim/truth) are the actions of GETs.
-    assert actions == set(PERMISSIONS) - {"read", *ADMIN_GETS.values()}, "every mutating action has an endpoint"
+    # "read" and "sim_truth" (GET /sim/truth) are the actions of GETs (and "read" of POST /tickets).
+    assert actions - {"read"} == set(PERMISSIONS) - {"read", *ADMIN_GETS.values()}, "every action has an endpoint"
 
 
 @pytest.mark.parametrize("role", ROLES)
