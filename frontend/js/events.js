@@ -9,10 +9,22 @@ import { refreshInForce as refreshRegistrationInForce } from "./registration.js"
 import { drawConvergence, loadResult, startSolveView } from "./solve.js";
 import { S } from "./state.js";
 import { onTeleopRefused, showTeleop } from "./teleop.js";
+import { reloadViewerFrames, ticket } from "./viewer.js";
 
-export function connectEvents() {
+// A single-use ticket per connection (POST /tickets): the token never sits in the URL, where any
+// proxy's access log would keep it.
+export async function connectEvents() {
+  let t;
+  try {
+    t = await ticket("events");
+  } catch (e) {
+    if (e.status === 401) { notify("The service refused the token: sign in again."); return; }
+    setTimeout(connectEvents, S.wsBackoff); // the service is unreachable: try again
+    S.wsBackoff = Math.min(S.wsBackoff * 2, 5000);
+    return;
+  }
   const proto = location.protocol === "https:" ? "wss://" : "ws://";
-  const ws = new WebSocket(`${proto}${location.host}/api/v1/events?token=${encodeURIComponent(S.token)}`);
+  const ws = new WebSocket(`${proto}${location.host}/api/v1/events?ticket=${encodeURIComponent(t)}`);
   S.ws = ws;
   ws.onopen = () => { S.wsBackoff = 500; };
   ws.onmessage = (e) => {
@@ -21,7 +33,7 @@ export function connectEvents() {
   };
   ws.onclose = (e) => {
     if (S.ws !== ws) return;
-    if (e.code === 4401) { notify("The event stream refused the token: sign in again."); return; }
+    // 4401 too: a refused ticket (late, or used); the next ticket's request tells a revoked token.
     setTimeout(connectEvents, S.wsBackoff); // reconnect: the banner shows NO LIVE DATA meanwhile
     S.wsBackoff = Math.min(S.wsBackoff * 2, 5000);
   };
@@ -31,7 +43,7 @@ function onEvent(ev) {
   switch (ev.type) {
     case "hello":
       showMode(ev.mode);
-      if (S.helloSeen) { refreshPosesSoon(); loadResult(); } // events missed while disconnected
+      if (S.helloSeen) { refreshPosesSoon(); loadResult(); reloadViewerFrames(); } // missed while disconnected
       S.helloSeen = true;
       break;
     case "mode":

@@ -16,6 +16,7 @@ import { drawConvergence, wireSolve } from "./solve.js";
 import { S } from "./state.js";
 import { showTab, wireTabs } from "./tabs.js";
 import { wireTeleop } from "./teleop.js";
+import { wireViewerLink } from "./viewer.js";
 
 async function signIn(token) {
   S.token = token.trim();
@@ -39,6 +40,7 @@ async function signIn(token) {
   connectEvents();
   const v = await api("/viewer");
   S.viewerPort = v.port;
+  S.viewerPath = v.port == null ? null : v.path || "/viewer/"; // the viewer, through this service
   await loadSessions();
   await refreshInForce();
   showTab(S.tab);
@@ -55,6 +57,7 @@ function wire() {
   $("#signout").onclick = signOut;
   wireBanner();
   wireTabs();
+  wireViewerLink();
   wireSessions();
   wireCapture();
   wireSolve();

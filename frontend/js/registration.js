@@ -8,6 +8,7 @@
 import { api, ApiError } from "./api.js";
 import { $, $$, fmtMm, guarded, notify, setText } from "./dom.js";
 import { S, may, whoMay } from "./state.js";
+import { loadViewerFrame } from "./viewer.js";
 
 // The step's own state (model, plan, what is digitised, the last fit); the page's shared S keeps
 // only what other modules read.
@@ -330,8 +331,7 @@ function loadViewer() {
     notify("The service runs without a 3D viewer (--viewer-port 0).");
     return;
   }
-  const frame = $("#viewer-registration");
-  if (!frame.src) frame.src = `${location.protocol}//${location.hostname}:${S.viewerPort}/`;
+  loadViewerFrame($("#viewer-registration"));
   frame.classList.remove("hidden");
   $("#scene-placeholder").classList.add("hidden");
 }

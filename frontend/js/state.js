@@ -7,7 +7,7 @@ export const S = {
   me: null, roles: {}, mode: null, ws: null, lastEvent: 0, wsBackoff: 500, helloSeen: false,
   sessions: [], session: null, sessionInfo: null, poses: [], inspection: null,
   result: null, review: null, inForce: null, convergence: [], solving: false,
-  capturing: false, autoRun: false, board: null, viewerPort: null, selectedPose: null, tab: "calibration",
+  capturing: false, autoRun: false, board: null, viewerPort: null, viewerPath: null, selectedPose: null, tab: "calibration",
 };
 
 export const may = (action) => !!S.me && S.me.may.includes(action);

@@ -7,16 +7,15 @@ import { refreshMotion } from "./motion.js";
 import { refreshRegistration } from "./registration.js";
 import { S } from "./state.js";
 import { refreshTeleop } from "./teleop.js";
+import { loadViewerFrame } from "./viewer.js";
 
 export function showTab(name) {
   S.tab = name;
   for (const t of $$(".tab")) t.classList.toggle("active", t.dataset.tab === name);
   for (const b of $$(".tab-body")) b.classList.toggle("hidden", b.id !== `tab-${name}`);
-  const url = S.viewerPort != null ? `${location.protocol}//${location.hostname}:${S.viewerPort}/` : null;
-  // The viewer's WebGL page loads when its tab is first shown, not with the dashboard.
-  if (name === "inspection" && url && !$("#viewer-inspect").src) $("#viewer-inspect").src = url;
-  if (name === "scene" && url && !$("#viewer-full").src) $("#viewer-full").src = url;
-  if (url) $("#viewer-link").href = url;
+  // The viewer's WebGL page loads when its tab is first shown, not with the dashboard (viewer.js).
+  if (name === "inspection") loadViewerFrame($("#viewer-inspect"));
+  if (name === "scene") loadViewerFrame($("#viewer-full"));
   if (name === "inspection") refreshPoses();
   if (name === "audit") loadAudit();
   if (name === "registration") refreshRegistration();

@@ -25,7 +25,7 @@ import numpy as np
 
 from app.auth import ROLES
 
-from ..process.process_support import HOST, Server, create_token
+from ..process.process_support import Server, create_token
 
 REPO = Path(__file__).resolve().parents[3]
 ARTIFACTS = REPO / "build" / "test-artifacts" / "browser"
@@ -92,7 +92,8 @@ def launch_failure(exc: Exception) -> str:
 @dataclass
 class LiveService:
     """A running ``hybridcal serve --sim`` on loopback: API and dashboard at ``url``, the viser
-    client at ``viewer_url``, and ``tokens[role]`` for every role of ``app.auth.ROLES``."""
+    client through the service at ``viewer_url(role)`` (``/viewer/`` with a fresh ticket), and
+    ``tokens[role]`` for every role of ``app.auth.ROLES``."""
 
     server: Server
     tokens: dict[str, str]
@@ -103,10 +104,13 @@ class LiveService:
         """The dashboard and REST API, e.g. ``http://127.0.0.1:41234`` (no trailing slash)."""
         return self.server.url
 
-    @property
-    def viewer_url(self) -> str:
-        """The viser 3D viewer's client, e.g. ``http://127.0.0.1:41235/``."""
-        return f"http://{HOST}:{self.server.viewer_port}/"
+    def viewer_url(self, role: str = "observer") -> str:
+        """The 3D viewer as the dashboard's iframes load it: through the service, with a single-use
+        ticket of ``role``, e.g. ``http://127.0.0.1:41234/viewer/?ticket=hct_…``."""
+        with self.api(role) as api:
+            r = api.post("/tickets", json={"purpose": "viewer"})
+            r.raise_for_status()
+        return f"{self.url}/viewer/?ticket={r.json()['ticket']}"
 
     def api(self, role: str = "observer") -> httpx.Client:
         """An HTTP client on the REST API (``/api/v1``) with ``role``'s token (close it, or use ``with``)."""
@@ -124,8 +128,9 @@ def start_service(data_dir: Path, log: Path, env: dict[str, str] | None = None) 
         with ThreadPoolExecutor(len(ROLES)) as pool:
             tokens = dict(zip(ROLES, pool.map(lambda role: create_token(data_dir, role), ROLES), strict=True))
         server.wait_ready()
-        wait_http(f"http://{HOST}:{server.viewer_port}/", timeout=30.0, what="the viewer")
         svc = LiveService(server, tokens, data_dir)
+        with svc.api("observer") as api:  # the viewer through the service's proxy (viser: loopback only)
+            wait_http(f"{svc.url}/viewer/", timeout=30.0, what="the viewer", headers=api.headers)
         wait_tracking_settled(svc)
     except BaseException:
         server.kill_group()
@@ -147,9 +152,9 @@ def wait_tracking_settled(svc: LiveService, *, timeout: float = 60.0) -> dict:
             time.sleep(0.25)
 
 
-def wait_http(url: str, *, timeout: float, what: str) -> None:
+def wait_http(url: str, *, timeout: float, what: str, headers=None) -> None:
     deadline = time.monotonic() + timeout
-    with httpx.Client(timeout=2.0) as c:
+    with httpx.Client(timeout=2.0, headers=headers) as c:
         while True:
             try:
                 if c.get(url).status_code == 200:

@@ -1,7 +1,8 @@
 """Fixtures of the browser tests: the real service and Debian's chromium through Playwright.
 
 - ``live_service`` (package): one ``hybridcal serve --sim`` on free loopback ports with a temporary
-  data dir; ``.url`` (dashboard and API), ``.viewer_url`` (viser client), ``.tokens[role]``,
+  data dir; ``.url`` (dashboard and API), ``.viewer_url(role)`` (the viser client through
+  ``/viewer/``, with a fresh ticket), ``.tokens[role]``,
   ``.api(role)`` (an httpx client on ``/api/v1``).
 - ``browser`` (package): chromium, launched once for the tests of this folder.
 - ``page`` (function): a new context and page (1400 x 900) per test; screenshotted (full page) into

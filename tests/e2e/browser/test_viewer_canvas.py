@@ -1,5 +1,6 @@
-"""The 3D viewer in a real browser: the viser client served on the viewer port gets a WebGL context
-and draws the scene the service sends it (not a blank canvas).
+"""The 3D viewer in a real browser: the viser client served through the service (``/viewer/?ticket=``,
+as the dashboard's iframes load it; page and WebSocket proxied to the loopback viser server) gets a
+WebGL context and draws the scene the service sends it (not a blank canvas).
 
 The pixels are judged on a screenshot of the canvas with every other element hidden (viser lays its
 control panel and notifications over the canvas, and their text alone would look "drawn"). The
@@ -13,7 +14,8 @@ import time
 
 import pytest
 
-from .browser_support import HOST, CanvasStats, artifact_path, canvas_stats, hide_overlays, shot
+from ..process.process_support import HOST
+from .browser_support import CanvasStats, artifact_path, canvas_stats, hide_overlays, shot
 
 THREE_CANVAS = "canvas[data-engine^='three.js']"  # three.js marks the canvas of its WebGLRenderer
 # Load the client, connect, receive the scene, first frames on SwiftShader (shader compilation, the
@@ -66,7 +68,8 @@ def _wait_drawn(page, canvas, timeout: float) -> tuple[bytes, CanvasStats]:
 
 
 def test_viewer_draws_the_scene(live_service, page, console_errors):
-    canvas = _open_viewer(page, live_service.viewer_url)
+    canvas = _open_viewer(page, live_service.viewer_url())
+    assert "ticket=" not in page.url, page.url  # exchanged for the cookie, gone from the page's URL
     gl = canvas.evaluate(_WEBGL_STATE)
     assert gl is not None, "the viewer's canvas has no WebGL context"
     assert not gl["lost"] and gl["width"] > 0 and gl["height"] > 0, gl
