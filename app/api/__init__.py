@@ -23,6 +23,7 @@ from .routes import (
     regions,
     registrations,
     sim,
+    tickets,
     tracking,
     viewer,
 )
@@ -47,5 +48,6 @@ for module in (models, registrations, sim, pointer):  # the registration of the 
     api_router.include_router(module.router)
 api_router.include_router(motion.router)  # tasks and teleoperation
 api_router.include_router(igtl.router)  # the OpenIGTLink bridge (3D Slicer, PLUS)
+api_router.include_router(tickets.router)  # single-use tickets for WebSockets and the viewer's iframes
 
 __all__ = ["api_router"]
