@@ -875,6 +875,8 @@ class IgtlOut(Out):
     proposals: int = 0  # POINT lists planned as tasks (origin "igtl")
     queued: int = 0
     last_error: IgtlErrorOut | None = None
+
+
 # ---------------------------------------------------------------------------------- tickets
 class TicketIn(Strict):
     """What the ticket opens: the event stream (``/events?ticket=``) or the 3D viewer's page
