@@ -132,9 +132,9 @@ class IgtlBridge:
         try:
             while not self._stop.is_set():
                 c = self._client
-                if c is not None:
-                    sel.modify(c.sock, selectors.EVENT_READ | (selectors.EVENT_WRITE if c.out or c.partial else 0))
                 try:
+                    if c is not None:
+                        sel.modify(c.sock, selectors.EVENT_READ | (selectors.EVENT_WRITE if c.out or c.partial else 0))
                     for key, _ in sel.select(IDLE_POLL_S if c is None else POLL_S):
                         if key.fileobj is self._listener:
                             self._accept(sel)
