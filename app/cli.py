@@ -73,6 +73,14 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     # would ignore.) No locks, no flush here: it may interrupt anything.
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda signum, _frame: end_by(signum))
+    settings = _settings(args)
+    if not settings.sim:  # the devices first, before the web stack's imports (~3 s): one line naming what is missing
+        from app.hardware import HardwareError, probe_devices
+
+        try:
+            probe_devices(settings)
+        except HardwareError as exc:
+            raise InputError(str(exc)) from None
     import asyncio
     import logging
 
@@ -82,15 +90,10 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     from app.main import create_app
     from app.viewer import PortInUse, check_port_free
 
-    settings = _settings(args)
     try:
         check_port_free(settings.host, settings.port)
         if settings.viewer_port:
             check_port_free(settings.host, settings.viewer_port)
-        if not settings.sim:  # the devices, before anything starts: one line naming what is missing
-            from app.hardware import probe_devices
-
-            probe_devices(settings)
     except (PortInUse, HardwareError) as exc:
         raise InputError(str(exc)) from None
     if args.create_tokens:
