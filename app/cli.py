@@ -46,6 +46,11 @@ def _settings(args: argparse.Namespace):
         from calib_core.formats import default_robot_description, parse_robot
 
         parse_robot({**default_robot_description(), "pattern": settings.pattern})
+    real = {"robot_serial": "--robot-serial", "camera_source": "--camera"}
+    if settings.sim and (devices := [flag for name, flag in real.items() if getattr(settings, name)]):
+        # --sim with a real device configured (a flag, or HYBRIDCAL_ROBOT_SERIAL left in the environment):
+        # which robot moves must never be a guess.
+        raise InputError(f"--sim drives the simulated robot and camera: drop {' and '.join(devices)} or --sim")
     if settings.sim_occluders and (settings.pattern or {}).get("type") != "charuco":
         raise InputError("sim_occluders draw hands over a ChArUco board: configure one (--board charuco ...)")
     return settings
@@ -113,11 +118,15 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         for role in ("observer", "technician", "surgeon", "admin"):
             sys.stderr.write(f"  {role:<11} token: {create_token(db, role, label=f'{role} (serve --create-tokens)')}\n")
         db.close()
-    sys.stderr.write(
-        f"hybridcal: dashboard and API on http://{settings.host}:{settings.port}/ "
-        f"(OpenAPI: /docs), 3D viewer on http://{settings.host}:{settings.port}/viewer/ "
+    viewer = (
+        f"3D viewer on http://{settings.host}:{settings.port}/viewer/ "
         f"(viser on 127.0.0.1:{settings.viewer_port}, behind the service's tokens)"
-        f"{' (simulated robot and camera)' if settings.sim else f' (robot on {settings.robot_serial})'}\n"
+        if settings.viewer_port
+        else "no 3D viewer (--viewer-port 0)"
+    )
+    devices = " (simulated robot and camera)" if settings.sim else f" (robot on {settings.robot_serial})"
+    sys.stderr.write(
+        f"hybridcal: dashboard and API on http://{settings.host}:{settings.port}/ (OpenAPI: /docs), {viewer}{devices}\n"
     )
     if settings.igtl_port is not None:
         where = f"{settings.igtl_host}:{settings.igtl_port}"

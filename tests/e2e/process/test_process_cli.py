@@ -37,6 +37,7 @@ def refusals(tmp_path_factory) -> dict[str, tuple[subprocess.CompletedProcess, i
         "no_camera": ([*serve, "--robot-serial", no_port], 0),
         "no_stereo": ([*serve, "--robot-serial", no_port, "--camera", "device:0"], 0),
         "robot_port": ([*serve, "--robot-serial", no_port, "--camera", "device:0", "--stereo", str(stereo)], 0),
+        "sim_and_robot": ([*serve, "--sim", "--robot-serial", no_port], 0),
         "role": (["token", "create", "--role", "nonsense", "--data-dir", str(data)], 0),
     }
     try:
@@ -83,6 +84,12 @@ def test_serve_without_sim_names_the_one_missing_device(refusals, case, says, no
     assert says in line and not_said not in line, line
     if case == "robot_port":
         assert "no-such-tty" in line, line
+
+
+def test_serve_refuses_sim_with_a_real_device(refusals):
+    """Which robot moves is never a guess: --sim beside a real robot's port is refused."""
+    line = _one_clear_line(refusals["sim_and_robot"][0])
+    assert "--sim" in line and "--robot-serial" in line, line
 
 
 def test_token_create_refuses_an_unknown_role(refusals):
