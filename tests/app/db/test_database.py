@@ -96,10 +96,24 @@ def test_four_processes_opening_a_new_database_at_once_all_succeed(backend, tmp_
     import subprocess
     import sys
 
-    code = "import sys; from app.db import open_database; open_database(sys.argv[1])"
-    for i in range(3):
+    # Each imports, says so, and opens the database only when all four are told to: they collide
+    # on every run, whatever the machine's load did to their imports.
+    code = (
+        "import sys; from app.db import open_database; print('ready', flush=True); sys.stdin.readline(); "
+        "open_database(sys.argv[1])"
+    )
+    # PostgreSQL: one round (the four collide in it); SQLite: three, as before.
+    for i in range(3 if backend == "sqlite" else 1):
         with database(backend, tmp_path, f"g{i}") as url:
-            procs = [subprocess.Popen([sys.executable, "-c", code, url], stderr=subprocess.PIPE) for _ in range(4)]
+            args = [sys.executable, "-c", code, url]
+            procs = [
+                subprocess.Popen(args, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                for _ in range(4)
+            ]
+            assert [p.stdout.readline() for p in procs] == [b"ready\n"] * 4
+            for p in procs:
+                p.stdin.write(b"go\n")
+                p.stdin.flush()
             errors = [p.communicate(timeout=60)[1].decode() for p in procs]
             assert all(p.returncode == 0 for p in procs), errors
 
