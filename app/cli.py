@@ -95,8 +95,10 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     from app.db import open_database
 
     # Opened (and migrated) once before the service starts: a database that cannot be is one line
-    # here (DatabaseUnavailable), not a traceback from the service's startup.
-    open_database(settings.url).close()
+    # here (DatabaseUnavailable), not a traceback from the service's startup. It stays open: it
+    # holds this process's claim on the robot (one service per robot and database; RobotInUse).
+    claim = open_database(settings.url)
+    claim.claim(settings.robot_id)
     if args.create_tokens:
         from app.auth import create_token
 
@@ -157,6 +159,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
     with asyncio.Runner(loop_factory=config.get_loop_factory()) as runner:
         runner.run(serve())
+    claim.close()
     return 0
 
 

@@ -1,7 +1,7 @@
 """Persistence: SQLAlchemy 2 models, the engine (SQLite with WAL and synchronous=FULL, or any URL
 such as PostgreSQL) and Alembic migrations."""
 
-from .engine import Database, DatabaseUnavailable, open_database
+from .engine import Database, DatabaseUnavailable, RobotInUse, open_database
 from .models import (
     ApiToken,
     AuditEntry,
@@ -27,6 +27,7 @@ __all__ = [
     "RegionRow",
     "RegistrationRow",
     "ResultRow",
+    "RobotInUse",
     "SessionRow",
     "open_database",
 ]

@@ -8,6 +8,7 @@ brought to the newest Alembic revision on every start (a new file is created fro
 from __future__ import annotations
 
 import fcntl
+import hashlib
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -23,6 +24,8 @@ from calib_core.errors import InputError
 MIGRATIONS = Path(__file__).resolve().parent.parent / "migrations"
 # The key of the PostgreSQL advisory lock that serialises migrations (any constant: "hybr").
 MIGRATION_LOCK_KEY = 0x68796272
+# The first key of the per-robot advisory locks of the serving processes (Database.claim): "serv".
+SERVE_LOCK_KEY = 0x73657276
 
 
 def _sqlite_pragmas(dbapi_connection, _record) -> None:
@@ -58,6 +61,7 @@ class Database:
         if url.startswith("sqlite"):
             event.listen(self.engine, "connect", _sqlite_pragmas)
         self._factory = sessionmaker(self.engine, expire_on_commit=False)
+        self._claim = None  # what holds claim()'s lock: an open file (SQLite) or a connection
 
     def migrate(self) -> None:
         """Upgrade the schema to the newest revision (creates the tables on a new database)."""
@@ -85,13 +89,57 @@ class Database:
         finally:
             s.close()
 
+    def claim(self, robot_id: str) -> None:
+        """Claim ``robot_id`` for this process (``hybridcal serve``) until it ends or :meth:`close`.
+
+        One service per robot and database: a second one for the same robot would chain the
+        same audit log from its own memory, and every write of one of them (an e-stop's audit
+        entry) would collide with the other's (a 500; on the hospital's shared PostgreSQL, two
+        operating rooms configured with the same robot id). PostgreSQL: a session advisory lock
+        on a connection of its own; SQLite: an exclusive ``flock`` on a file beside the database.
+        Either is released by the system when the process dies, however (SIGKILL included).
+        :class:`RobotInUse` when another live process holds the claim."""
+        if self.url.startswith("sqlite:///"):
+            path = Path(self.url.removeprefix("sqlite:///"))
+            digest = hashlib.sha256(robot_id.encode()).hexdigest()[:16]
+            f = open(path.with_name(f"{path.name}.serve-{digest}.lock"), "w")  # held open: the claim
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                f.close()
+                raise RobotInUse(robot_id, self.url) from None
+            self._claim = f
+        elif self.engine.dialect.name == "postgresql":
+            conn = self.engine.connect()
+            got = conn.exec_driver_sql(
+                "SELECT pg_try_advisory_lock(%(key)s, hashtext(%(robot)s))", {"key": SERVE_LOCK_KEY, "robot": robot_id}
+            ).scalar()
+            conn.commit()  # a session lock: it outlives the transaction
+            if not got:
+                conn.close()
+                raise RobotInUse(robot_id, self.url)
+            self._claim = conn
+
     def close(self) -> None:
+        if self._claim is not None:
+            self._claim.close()
+            self._claim = None
         self.engine.dispose()
 
 
 class DatabaseUnavailable(InputError):
     """The database cannot be opened: a malformed URL, a driver not installed, a server that does
     not answer or refuses the login, a schema that cannot be migrated. The CLI says it in one line."""
+
+
+class RobotInUse(DatabaseUnavailable):
+    """Another live process serves this robot on this database (:meth:`Database.claim`)."""
+
+    def __init__(self, robot_id: str, url: str):
+        super().__init__(
+            f"robot {robot_id!r} is already served by another process on the database {_shown(url)}: "
+            "one service per robot (stop it, or give this one its own HYBRIDCAL_ROBOT_ID)"
+        )
 
 
 def open_database(url: str) -> Database:

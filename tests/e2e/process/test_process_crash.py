@@ -30,7 +30,7 @@ from app.api.schemas import PoseIn
 from calib_core.formats import default_robot, default_robot_description, parse_measurements
 from calib_core.simulate import SimulationConfig, simulate
 
-from .process_support import audit_entries, auth, create_token, wait_until
+from .process_support import audit_entries, auth, create_token, free_port, run_cli, wait_until
 
 N_CAL = 30  # poses of the calibration that is put in force
 N_STREAM = 170  # poses offered to the stream (far more than are sent before the kill)
@@ -142,6 +142,9 @@ def crash(servers, database_url, tmp_path_factory) -> Iterator[dict]:
         rec["mode_after"] = c.get("/api/v1/mode", headers=tech).json()
         rec["robot_after"] = c.get("/api/v1/robot", headers=tech).json()
         rec["active_again"] = _request_active(c, surgeon)
+    # A second server for the same robot on the same database, while the restarted one runs.
+    second = ["serve", "--sim", "--port", str(free_port()), "--viewer-port", str(free_port()), "--data-dir", str(data)]
+    rec["second_server"] = run_cli([*second, *(["--database-url", database_url] if database_url else [])])
     yield rec
     again.kill_group()  # not running on while the next backend's scenario does
 
@@ -170,6 +173,17 @@ def test_restart_on_the_same_port_right_after_a_crash(crash):
     with SO_REUSEADDR (uvicorn does) and so must its own 'port in use' check."""
     ok, why = crash["same_port_restart"]
     assert ok, f"restart on the same port refused: {why}"
+
+
+def test_a_second_server_for_the_same_robot_and_database_is_refused_in_one_line(crash):
+    """One service per robot and database (the claim: an advisory lock on PostgreSQL, a file lock
+    beside SQLite's file): a second one would chain the audit log from its own memory and every
+    e-stop's entry would collide with the first one's. The killed server's claim did not outlive
+    it (the restart above got it)."""
+    proc = crash["second_server"]
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "is already served by another process" in lines[0], proc.stderr
 
 
 # ----------------------------------------------------------------------------- what survived it
