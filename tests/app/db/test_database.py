@@ -179,31 +179,32 @@ def test_activations_at_once_all_succeed_and_one_is_in_force(db_url):
         assert result_id in result_ids
 
 
-def test_connections_closed_by_the_server_are_replaced_before_the_next_write(backend, db_url):
+def test_connections_closed_by_the_server_are_replaced_before_the_next_write():
     """A PostgreSQL restart (or a failover, or a dropped idle connection) closes the pool's
-    connections under it: the next audit entry, the next token check still succeed."""
-    if backend != "postgresql":
-        pytest.skip("only a database server closes a client's connections")
+    connections under it: the next audit entry, the next token check still succeed. (PostgreSQL
+    only: no server closes SQLite's.)"""
     from sqlalchemy import create_engine, text
 
     from app.services.audit import AuditStore
-    from tests.db_backends import postgres_admin_url
+    from tests.db_backends import postgres_admin_url, postgres_database
 
-    db = open_database(db_url)
-    token = create_token(db, "surgeon", "restart")
-    store = AuditStore(db, robot_id="or-pre-ping")
-    store.append({"seq": 0, "hash": "0" * 64, "event": "before"})
-    admin = create_engine(postgres_admin_url(), isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        name = db.engine.url.database
-        killed = conn.execute(
-            text("SELECT count(pg_terminate_backend(pid)) FROM pg_stat_activity WHERE datname = :d"), {"d": name}
-        ).scalar()
-    admin.dispose()
-    assert killed >= 1  # the pool's connection was one of them
-    store.append({"seq": 1, "hash": "1" * 64, "event": "after"})
-    assert [e["event"] for e in store.entries()] == ["before", "after"]
-    assert authenticate(db, token).label == "restart"
+    with postgres_database("pre_ping") as url:
+        db = open_database(url)
+        token = create_token(db, "surgeon", "restart")
+        store = AuditStore(db, robot_id="or-pre-ping")
+        store.append({"seq": 0, "hash": "0" * 64, "event": "before"})
+        admin = create_engine(postgres_admin_url(), isolation_level="AUTOCOMMIT")
+        with admin.connect() as conn:
+            killed = conn.execute(
+                text("SELECT count(pg_terminate_backend(pid)) FROM pg_stat_activity WHERE datname = :d"),
+                {"d": db.engine.url.database},
+            ).scalar()
+        admin.dispose()
+        assert killed >= 1  # the pool's connection was one of them
+        store.append({"seq": 1, "hash": "1" * 64, "event": "after"})
+        assert [e["event"] for e in store.entries()] == ["before", "after"]
+        assert authenticate(db, token).label == "restart"
+        db.close()
 
 
 def test_token_create_stores_the_token_and_keeps_the_urls_password_out_of_its_output(backend, db_url, tmp_path, capsys):
