@@ -43,7 +43,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.requests import HTTPConnection
 from starlette.websockets import WebSocketDisconnect
 
-from app.api.deps import bearer_token, connection_principal
+from app.api.deps import principal_of
 from app.auth import PERMISSIONS, Principal
 from app.errors import Forbidden, Unauthorized, ViewerUnavailable
 from app.tickets import ViewerSessions
@@ -116,17 +116,20 @@ router = APIRouter(include_in_schema=False)
 
 
 async def _principal(conn: HTTPConnection) -> tuple[Principal | None, str, str | None]:
-    """The principal of a viewer request, how it came (``token``, ``ticket``, ``cookie``; "" for
-    none) and, by cookie, the cookie's value (an open WebSocket keeps that session alive)."""
-    if bearer_token(conn):
-        return await connection_principal(conn, "viewer"), "token", None
-    if conn.query_params.get("ticket"):
-        return await connection_principal(conn, "viewer"), "ticket", None
+    """The principal of a viewer request, how it came (``token``: the bearer header, ``ticket``,
+    ``cookie``; "" for none) and, by cookie, the cookie's value (an open WebSocket keeps that
+    session alive). Never a token in the URL: the point of tickets is that none is ever there."""
+    state = conn.app.state
+    scheme, _, token = conn.headers.get("authorization", "").partition(" ")
+    if scheme.lower() == "bearer" and token.strip():
+        return await principal_of(state.tokens, token.strip()), "token", None
+    ticket = conn.query_params.get("ticket", "")
+    if ticket:
+        return await run_in_threadpool(state.tickets.redeem, ticket, "viewer"), "ticket", None
     cookie = conn.cookies.get(ViewerSessions.COOKIE, "")
     if not cookie:
         return None, "", None
-    sessions: ViewerSessions = conn.app.state.viewer_sessions
-    return await run_in_threadpool(sessions.principal, cookie), "cookie", cookie
+    return await run_in_threadpool(state.viewer_sessions.principal, cookie), "cookie", cookie
 
 
 def _query_without(conn: HTTPConnection, *names: str) -> str:

@@ -74,9 +74,10 @@ def test_401_without_credentials(svc):
         assert svc.client.get("/viewer/").status_code == 401
     finally:
         svc.client.cookies.clear()
-    with pytest.raises(WebSocketDisconnect) as e, svc.client.websocket_connect("/viewer", subprotocols=[SUBPROTOCOL]):
-        pass
-    assert e.value.code == 4401
+    for url in ("/viewer", f"/viewer?token={svc.tokens['admin']}"):  # no token in a URL, here
+        with pytest.raises(WebSocketDisconnect) as e, svc.client.websocket_connect(url, subprotocols=[SUBPROTOCOL]):
+            pass
+        assert e.value.code == 4401
 
 
 def test_the_page_with_a_bearer_header_is_vipers_own(svc):
