@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import ssl
 from collections import Counter
 from urllib.parse import urlencode
 
@@ -113,6 +114,7 @@ def refusal(principal: Principal, data: bytes) -> str | None:
 
 
 router = APIRouter(include_in_schema=False)
+_TLS = ssl.create_default_context()
 
 
 async def _principal(conn: HTTPConnection) -> tuple[Principal | None, str, str | None]:
@@ -184,7 +186,9 @@ async def viewer_http(request: Request, path: str) -> Response:
         )
         response.headers["Cache-Control"] = "no-store"
         return response
-    client = httpx.AsyncClient(timeout=UPSTREAM_TIMEOUT_S, trust_env=False)  # no proxy from the environment
+    # No proxy from the environment; the TLS context built once (plain HTTP to loopback never uses it,
+    # but httpx builds one per client: ~40 ms a request).
+    client = httpx.AsyncClient(timeout=UPSTREAM_TIMEOUT_S, trust_env=False, verify=_TLS)
     upstream = client.build_request(
         "GET",
         f"http://{UPSTREAM_HOST}:{port}/{path}" + _query_without(request, "ticket", "token"),
