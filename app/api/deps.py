@@ -44,9 +44,9 @@ async def principal_of(tokens: TokenCache, token: str) -> Principal | None:
 
 
 async def connection_principal(conn: HTTPConnection, purpose: str) -> Principal | None:
-    """Who opens a WebSocket (or loads the viewer's page): the bearer token (header, or ``?token=``
-    on a WebSocket), else a single-use ``?ticket=`` for ``purpose`` (consumed here); None if
-    neither is valid. A ticket's redemption checks its token in the database (in the thread pool)."""
+    """Who opens a WebSocket (``/events``): the bearer token (header, or ``?token=`` on a WebSocket),
+    else a single-use ``?ticket=`` for ``purpose`` (consumed here); None if neither is valid. A
+    ticket's redemption checks its token in the database (in the thread pool)."""
     token = bearer_token(conn)
     if token:
         return await principal_of(conn.app.state.tokens, token)

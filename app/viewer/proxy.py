@@ -37,12 +37,14 @@ from urllib.parse import urlencode
 
 import httpx
 import msgspec
+import websockets
 from fastapi import APIRouter, Request, WebSocket
 from fastapi.responses import RedirectResponse, Response, StreamingResponse
 from starlette.background import BackgroundTask
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import HTTPConnection
 from starlette.websockets import WebSocketDisconnect
+from websockets.asyncio.client import connect
 
 from app.api.deps import principal_of
 from app.auth import PERMISSIONS, Principal
@@ -215,9 +217,6 @@ async def viewer_http(request: Request, path: str) -> Response:
 @router.websocket("/viewer/")
 async def viewer_ws(ws: WebSocket) -> None:
     """viser's WebSocket, relayed to the loopback server; the client's messages filtered by role."""
-    import websockets
-    from websockets.asyncio.client import connect
-
     principal, _, cookie = await _principal(ws)
     if principal is None or not principal.may("view"):
         await ws.close(code=4401 if principal is None else 4403, reason="the 3D viewer needs a token")
@@ -273,7 +272,6 @@ async def _close(upstream) -> None:
     """Close the connection to viser, reading (and discarding) what it still sends meanwhile: in
     tele_surgical it sends 30 frames a second, and a connection nobody reads stops reading its
     socket once its queue is full — viser's answer to the close would then never be seen."""
-    import websockets
 
     async def drain() -> None:
         try:
@@ -298,8 +296,6 @@ class _Relay:
 
     async def to_viser(self) -> None:
         """Browser → viser, what the principal's role may send."""
-        import websockets
-
         try:
             while True:
                 message = await self.ws.receive()
@@ -322,8 +318,6 @@ class _Relay:
     async def to_browser(self) -> None:
         """viser → browser, as it comes (the scene, the panel); viser's close code is passed on
         (1002: its version check, which its client shows)."""
-        import websockets
-
         try:
             async for data in self.upstream:
                 if isinstance(data, bytes):
