@@ -262,7 +262,7 @@ async def _end(ws: WebSocket, upstream, relay: _Relay, tasks: list[asyncio.Futur
     code, reason = relay.close_with
     try:
         await ws.close(code=code, reason=reason)
-    except (RuntimeError, OSError):  # already closed by the browser (uvicorn: ClientDisconnected)
+    except (WebSocketDisconnect, RuntimeError, OSError):  # the browser left first (Starlette: 1006)
         pass
     if relay.dropped:
         log.warning("viewer: %s's connection ended; dropped messages: %s", relay.principal.actor, dict(relay.dropped))
