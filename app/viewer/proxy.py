@@ -31,19 +31,22 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import ssl
 from collections import Counter
 from urllib.parse import urlencode
 
 import httpx
 import msgspec
+import websockets
 from fastapi import APIRouter, Request, WebSocket
 from fastapi.responses import RedirectResponse, Response, StreamingResponse
 from starlette.background import BackgroundTask
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import HTTPConnection
 from starlette.websockets import WebSocketDisconnect
+from websockets.asyncio.client import connect
 
-from app.api.deps import bearer_token, connection_principal
+from app.api.deps import principal_of
 from app.auth import PERMISSIONS, Principal
 from app.errors import Forbidden, Unauthorized, ViewerUnavailable
 from app.tickets import ViewerSessions
@@ -113,20 +116,24 @@ def refusal(principal: Principal, data: bytes) -> str | None:
 
 
 router = APIRouter(include_in_schema=False)
+_TLS = ssl.create_default_context()
 
 
 async def _principal(conn: HTTPConnection) -> tuple[Principal | None, str, str | None]:
-    """The principal of a viewer request, how it came (``token``, ``ticket``, ``cookie``; "" for
-    none) and, by cookie, the cookie's value (an open WebSocket keeps that session alive)."""
-    if bearer_token(conn):
-        return await connection_principal(conn, "viewer"), "token", None
-    if conn.query_params.get("ticket"):
-        return await connection_principal(conn, "viewer"), "ticket", None
+    """The principal of a viewer request, how it came (``token``: the bearer header, ``ticket``,
+    ``cookie``; "" for none) and, by cookie, the cookie's value (an open WebSocket keeps that
+    session alive). Never a token in the URL: the point of tickets is that none is ever there."""
+    state = conn.app.state
+    scheme, _, token = conn.headers.get("authorization", "").partition(" ")
+    if scheme.lower() == "bearer" and token.strip():
+        return await principal_of(state.tokens, token.strip()), "token", None
+    ticket = conn.query_params.get("ticket", "")
+    if ticket:
+        return await run_in_threadpool(state.tickets.redeem, ticket, "viewer"), "ticket", None
     cookie = conn.cookies.get(ViewerSessions.COOKIE, "")
     if not cookie:
         return None, "", None
-    sessions: ViewerSessions = conn.app.state.viewer_sessions
-    return await run_in_threadpool(sessions.principal, cookie), "cookie", cookie
+    return await run_in_threadpool(state.viewer_sessions.principal, cookie), "cookie", cookie
 
 
 def _query_without(conn: HTTPConnection, *names: str) -> str:
@@ -181,7 +188,9 @@ async def viewer_http(request: Request, path: str) -> Response:
         )
         response.headers["Cache-Control"] = "no-store"
         return response
-    client = httpx.AsyncClient(timeout=UPSTREAM_TIMEOUT_S, trust_env=False)  # no proxy from the environment
+    # No proxy from the environment; the TLS context built once (plain HTTP to loopback never uses it,
+    # but httpx builds one per client: ~40 ms a request).
+    client = httpx.AsyncClient(timeout=UPSTREAM_TIMEOUT_S, trust_env=False, verify=_TLS)
     upstream = client.build_request(
         "GET",
         f"http://{UPSTREAM_HOST}:{port}/{path}" + _query_without(request, "ticket", "token"),
@@ -208,9 +217,6 @@ async def viewer_http(request: Request, path: str) -> Response:
 @router.websocket("/viewer/")
 async def viewer_ws(ws: WebSocket) -> None:
     """viser's WebSocket, relayed to the loopback server; the client's messages filtered by role."""
-    import websockets
-    from websockets.asyncio.client import connect
-
     principal, _, cookie = await _principal(ws)
     if principal is None or not principal.may("view"):
         await ws.close(code=4401 if principal is None else 4403, reason="the 3D viewer needs a token")
@@ -256,7 +262,7 @@ async def _end(ws: WebSocket, upstream, relay: _Relay, tasks: list[asyncio.Futur
     code, reason = relay.close_with
     try:
         await ws.close(code=code, reason=reason)
-    except (RuntimeError, OSError):  # already closed by the browser (uvicorn: ClientDisconnected)
+    except (WebSocketDisconnect, RuntimeError, OSError):  # the browser left first (Starlette: 1006)
         pass
     if relay.dropped:
         log.warning("viewer: %s's connection ended; dropped messages: %s", relay.principal.actor, dict(relay.dropped))
@@ -266,7 +272,6 @@ async def _close(upstream) -> None:
     """Close the connection to viser, reading (and discarding) what it still sends meanwhile: in
     tele_surgical it sends 30 frames a second, and a connection nobody reads stops reading its
     socket once its queue is full — viser's answer to the close would then never be seen."""
-    import websockets
 
     async def drain() -> None:
         try:
@@ -291,8 +296,6 @@ class _Relay:
 
     async def to_viser(self) -> None:
         """Browser → viser, what the principal's role may send."""
-        import websockets
-
         try:
             while True:
                 message = await self.ws.receive()
@@ -315,8 +318,6 @@ class _Relay:
     async def to_browser(self) -> None:
         """viser → browser, as it comes (the scene, the panel); viser's close code is passed on
         (1002: its version check, which its client shows)."""
-        import websockets
-
         try:
             async for data in self.upstream:
                 if isinstance(data, bytes):
