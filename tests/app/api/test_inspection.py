@@ -164,7 +164,7 @@ def test_camera_preview_says_when_the_camera_is_dead(service):
 
 
 def test_viewer_endpoints_without_a_viewer(service):
-    assert service.get("/viewer").json() == {"port": None, "selection": None, "registration": None}
+    assert service.get("/viewer").json() == {"port": None, "path": None, "selection": None, "registration": None}
     sid = service.new_session(simulated_poses(3))
     r = service.put("/viewer/selection", json={"session": sid, "index": 0})
     assert r.status_code == 409 and "--viewer-port 0" in r.json()["detail"]
