@@ -50,7 +50,7 @@ $(CHROMIUM):
 # One BLAS thread per process: two workers and the services they start share two cores, and
 # OpenBLAS's spinning threads made a numpy-heavy test 4x slower.
 test: $(STAMP) $(BROWSER)
-	OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(BIN)/python -m pytest -n 2 --dist loadgroup --durations=15
+	OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(BIN)/python -m pytest -n 2 --dist loadgroup --no-loadscope-reorder --durations=15
 
 # `make test` with the PostgreSQL cases too (tests/db_backends.py): a throw-away cluster on a Unix
 # socket for the run (.ci/postgres; Debian's PostgreSQL installed when missing), removed after it.

@@ -40,6 +40,20 @@ def pytest_collection_modifyitems(config, items):
             if callspec is not None and callspec.params.get("backend") == "postgresql":
                 group += ":postgresql"  # no brackets: xdist takes a group ending in "]" for a test id
             item.add_marker(pytest.mark.xdist_group(group))
+    # Longest groups first (``make test`` passes --no-loadscope-reorder, so xdist hands the groups
+    # out in this order): the browser group (~3.5 min on one worker) and the real-server process
+    # modules start at once beside the rest, instead of last, where they left one worker running
+    # alone at the end. A stable sort: a module's tests keep their order.
+    items.sort(key=lambda item: _start_rank(item.nodeid))
+
+
+#: tests/e2e/<folder>/: how early its groups start (lower first); everything else after them.
+_START_FIRST = {"browser": 0, "process": 1}
+
+
+def _start_rank(nodeid: str) -> int:
+    parts = nodeid.split("/")
+    return _START_FIRST.get(parts[2], 9) if len(parts) > 3 and parts[:2] == ["tests", "e2e"] else 9
 
 
 @pytest.fixture(scope="session")
