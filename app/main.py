@@ -171,7 +171,7 @@ def create_app(settings: Settings | None = None, *, stop_requested: Callable[[],
         finally:
             # Each step is bounded, and runs even if the one before failed: the process must end.
             for step in (igtl.stop if igtl is not None else None, runtime.stop,
-                         viewer.stop if viewer is not None else None, db.close):  # fmt: skip
+                         viewer.stop if viewer is not None else None, audit.close, db.close):  # fmt: skip
                 try:
                     if step is not None:
                         step()

@@ -144,7 +144,8 @@ class Runtime:
         return audit
 
     def _persist_audit(self, entry: dict) -> None:
-        """The audit sink: durable before the event returns; then published."""
+        """The audit sink: durable before the event returns (or, while the database refuses,
+        waiting in order in the store: the event stands either way); then published."""
         self.audit_store.append(entry)
         self._status_version += 1  # GET /mode must not answer from a snapshot older than this event
         self.hub.publish("audit", entry=entry)

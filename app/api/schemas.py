@@ -315,6 +315,7 @@ class VerificationOut(Out):
 
 class AuditOut(Out):
     total: int
+    unstored: int = 0  # entries kept in memory while the database cannot take them (written in order later)
     entries: list[dict[str, Any]]  # hash-chained entries, oldest first (app.supervisor.audit)
     verification: VerificationOut
 
