@@ -37,13 +37,15 @@ async def events(ws: WebSocket):
     await ws.accept()
     hub = ws.app.state.hub
     subscriber, queue = hub.subscribe()
-    gone = asyncio.ensure_future(_until_disconnect(ws, principal, queue))
+    standing = _Standing()
+    gone = asyncio.ensure_future(_until_disconnect(ws, principal, queue, standing))
     gone.add_done_callback(lambda _: _wake(queue))
+    recheck = asyncio.ensure_future(_recheck(ws, principal, standing, queue))
     try:
         await ws.send_json({"type": "hello", "role": principal.role, "mode": ws.app.state.runtime.mode_status()})
         while True:
             msg = await queue.get()
-            if msg is None or gone.done():
+            if msg is None or gone.done() or standing.revoked:
                 return
             dropped = hub.take_dropped(subscriber)
             if dropped:
@@ -54,6 +56,41 @@ async def events(ws: WebSocket):
     finally:
         hub.unsubscribe(subscriber)
         gone.cancel()
+        recheck.cancel()
+        if standing.revoked:
+            try:
+                await ws.close(code=4401, reason="the token was revoked")
+            except RuntimeError:  # already closed
+                pass
+
+
+#: An open stream re-checks its token this often (the token cache's own 5 s, and the viewer's): a
+#: revoked token's stream is closed, and its teleop messages are refused from the check on.
+RECHECK_S = 5.0
+
+
+class _Standing:
+    """Whether the stream's token still stands (set by :func:`_recheck`)."""
+
+    revoked = False
+
+
+async def _recheck(ws: WebSocket, principal, standing: _Standing, queue: asyncio.Queue) -> None:
+    """Every :data:`RECHECK_S`, the token in the database (in the thread pool): revoked, or its
+    role changed, ends the stream (4401), as it ends the viewer's."""
+    from app.auth import authenticate_id
+
+    db = ws.app.state.db
+    while True:
+        await asyncio.sleep(RECHECK_S)
+        try:
+            now = await asyncio.to_thread(authenticate_id, db, principal.token_id)
+        except Exception:  # the database not answering is not a revocation: check again later
+            continue
+        if now is None or now.role != principal.role:
+            standing.revoked = True
+            _wake(queue)
+            return
 
 
 def _wake(queue: asyncio.Queue) -> None:
@@ -64,7 +101,7 @@ def _wake(queue: asyncio.Queue) -> None:
         pass
 
 
-async def _until_disconnect(ws: WebSocket, principal, queue: asyncio.Queue) -> None:
+async def _until_disconnect(ws: WebSocket, principal, queue: asyncio.Queue, standing: _Standing) -> None:
     """Read what the client sends until the connection closes: teleop messages (contract §10) are
     applied; anything else is ignored. A refused teleop message is answered on the stream."""
     try:
@@ -74,7 +111,7 @@ async def _until_disconnect(ws: WebSocket, principal, queue: asyncio.Queue) -> N
                 return
             text = message.get("text")
             if text and '"teleop"' in text:
-                reply = _teleop(ws, principal, text)
+                reply = _teleop(ws, principal, text, revoked=standing.revoked)
                 if reply is not None:
                     try:
                         queue.put_nowait(reply)
@@ -84,7 +121,7 @@ async def _until_disconnect(ws: WebSocket, principal, queue: asyncio.Queue) -> N
         pass
 
 
-def _teleop(ws: WebSocket, principal, text: str) -> dict | None:
+def _teleop(ws: WebSocket, principal, text: str, *, revoked: bool = False) -> dict | None:
     """Apply one ``{"type": "teleop", ...}`` message (on the event loop, as ``POST /teleop``);
     None when applied, else the refusal to send back."""
     try:
@@ -94,6 +131,8 @@ def _teleop(ws: WebSocket, principal, text: str) -> dict | None:
     if not isinstance(data, dict) or data.get("type") != "teleop":
         return None
     seq = data.get("seq")
+    if revoked:
+        return {"type": "teleop_refused", "seq": seq, "reason": "the token was revoked"}
     if not principal.may("takeover"):
         return {"type": "teleop_refused", "seq": seq, "reason": f"the role {principal.role} may not teleoperate"}
     try:

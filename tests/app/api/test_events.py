@@ -86,3 +86,25 @@ def test_header_token_and_region_and_pose_events(service):
         assert service.post(f"/calibrations/{sid}/poses", json=simulated_poses(3)[0]).status_code == 201
         msg = _until(ws, "pose", session=sid)
         assert msg["index"] == 0 and msg["source"] == "api"
+
+
+def test_a_revoked_tokens_open_stream_is_closed_and_its_teleop_refused(service, monkeypatch):
+    """A token revoked while its stream is open (a surgeon's, which could teleoperate over it)
+    loses the stream at the next re-check: closed with 4401, as the viewer's socket is."""
+    from app.api.routes import events
+    from app.auth import create_token
+    from app.db import ApiToken
+
+    monkeypatch.setattr(events, "RECHECK_S", 0.2)  # the service's own knob, shortened for the test
+    db = service.app.state.db
+    token = create_token(db, "surgeon", label="revoked while streaming")
+    with service.client.websocket_connect(URL, headers={"Authorization": f"Bearer {token}"}) as ws:
+        assert ws.receive_json()["type"] == "hello"
+        _until(ws, "tool")  # the stream runs (tool events at 10 Hz)
+        with db.session() as s:
+            s.query(ApiToken).filter(ApiToken.label == "revoked while streaming").update({"revoked": True})
+        deadline = time.monotonic() + 10
+        with pytest.raises(WebSocketDisconnect) as e:
+            while time.monotonic() < deadline:
+                ws.receive_json()
+        assert e.value.code == 4401, e.value
