@@ -49,13 +49,17 @@ $(CHROMIUM):
 # Both cores: pytest-xdist, a module's tests (and all browser tests) on one process (tests/conftest.py).
 # One BLAS thread per process: two workers and the services they start share two cores, and
 # OpenBLAS's spinning threads made a numpy-heavy test 4x slower.
+# The persistence tests also run on PostgreSQL: a throw-away cluster for the run (.ci/postgres
+# maybe: installs Debian's PostgreSQL when it is missing and it can; where it cannot, those cases
+# skip with the reason), unless HYBRIDCAL_TEST_POSTGRES_URL already names one.
 test: $(STAMP) $(BROWSER)
-	OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(BIN)/python -m pytest -n 2 --dist loadgroup --no-loadscope-reorder --durations=15
+	$(if $(HYBRIDCAL_TEST_POSTGRES_URL),,bash .ci/postgres maybe) env OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 \
+	  $(BIN)/python -m pytest -n 2 --dist loadgroup --no-loadscope-reorder --durations=15
 
-# `make test` with the PostgreSQL cases too (tests/db_backends.py): a throw-away cluster on a Unix
-# socket for the run (.ci/postgres; Debian's PostgreSQL installed when missing), removed after it.
+# `make test`, the PostgreSQL cases (tests/db_backends.py) required: where no cluster can be had,
+# they fail instead of being skipped (as in CI).
 test-postgres: $(STAMP)
-	HYBRIDCAL_REQUIRE_POSTGRES=1 bash .ci/postgres run $(MAKE) test
+	HYBRIDCAL_REQUIRE_POSTGRES=1 $(MAKE) test
 
 # Property tests with new random examples (the suite itself draws the same ones on every run).
 explore: $(STAMP)
