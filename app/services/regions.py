@@ -9,6 +9,8 @@ region cannot be placed and the clearance is unknown (``placed: false`` here).
 
 from __future__ import annotations
 
+import threading
+
 from sqlalchemy import func, select
 
 from app.db import Database, RegionRow
@@ -44,6 +46,11 @@ class RegionService:
 
     def __init__(self, db: Database, *, robot_id: str, supervisor: Supervisor, hub: EventHub):
         self.db, self.robot_id, self.supervisor, self.hub = db, robot_id, supervisor, hub
+        # One change at a time, from its write to the regions put in force: two creates at once
+        # could otherwise both pass the count, or put their snapshots in force in the wrong order
+        # (the older one last: a stored region not enforced). One service per robot (its claim on
+        # the robot id), so a lock in the process is enough.
+        self._changing = threading.Lock()
 
     def load(self) -> None:
         """Put the stored regions in force in the supervisor (on start and after every change)."""
@@ -78,20 +85,24 @@ class RegionService:
         if frame not in FRAMES:
             raise ValueError(f"unknown region frame {frame!r}: one of {', '.join(FRAMES)}")
         region_from_params(kind, params, name=name)
-        with self.db.session() as s:
-            n = s.scalar(select(func.count()).where(RegionRow.robot_id == self.robot_id)) or 0
-            if n >= MAX_REGIONS:
-                raise Conflict(f"at most {MAX_REGIONS} regions per robot")
-            row = RegionRow(robot_id=self.robot_id, name=name, kind=kind, params=params, created_by=actor, frame=frame)
-            s.add(row)
-            s.flush()
-            out = region_json(row, placed=self._placed)
-        self.load()
+        with self._changing:
+            with self.db.session() as s:
+                n = s.scalar(select(func.count()).where(RegionRow.robot_id == self.robot_id)) or 0
+                if n >= MAX_REGIONS:
+                    raise Conflict(f"at most {MAX_REGIONS} regions per robot")
+                row = RegionRow(
+                    robot_id=self.robot_id, name=name, kind=kind, params=params, created_by=actor, frame=frame
+                )
+                s.add(row)
+                s.flush()
+                out = region_json(row, placed=self._placed)
+            self.load()
         self.hub.publish("regions", change="created", id=out["id"])
         return out
 
     def delete(self, region_id: int) -> None:
-        with self.db.session() as s:
-            s.delete(self._row(s, region_id))
-        self.load()
+        with self._changing:
+            with self.db.session() as s:
+                s.delete(self._row(s, region_id))
+            self.load()
         self.hub.publish("regions", change="deleted", id=region_id)

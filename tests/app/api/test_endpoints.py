@@ -481,3 +481,31 @@ def test_timestamps_carry_a_time_zone_and_agree_between_create_and_get(service):
         assert _iso(service.get(f"/regions/{rid}").json()["created_at"]) == _iso(r.json()["created_at"])
     finally:
         service.delete(f"/regions/{rid}", role="surgeon")
+
+
+def test_regions_created_at_once_are_all_in_force(service):
+    """Creates racing each other: every stored region is the supervisor's (none stored but left
+    unenforced because an older snapshot of the list was put in force last)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    p = _tool(service)
+
+    def create(i: int):
+        body = {
+            "name": f"racing {i}",
+            "kind": "sphere",
+            "params": {"centre": (p + [0, 0, 300 + 5 * i]).tolist(), "radius": 1},
+        }
+        return service.post("/regions", role="surgeon", json=body)
+
+    with ThreadPoolExecutor(8) as pool:
+        answers = list(pool.map(create, range(24)))
+    try:
+        assert all(r.status_code == 201 for r in answers), [r.text for r in answers if r.status_code != 201]
+        stored = {r["name"] for r in service.get("/regions").json()}
+        assert stored == {f"racing {i}" for i in range(24)}
+        assert {r.name for r in service.app.state.runtime.supervisor.regions} == stored
+    finally:
+        for r in answers:
+            if r.status_code == 201:
+                service.delete(f"/regions/{r.json()['id']}", role="surgeon")
