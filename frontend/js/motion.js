@@ -218,13 +218,19 @@ async function loadTrace(id, { replace = false } = {}) {
   schedulePlot();
 }
 
+// Whether task ``t`` (another client's, 3D Slicer's proposal, a restart) takes the place of the
+// one ``shown``: if none is, or ``t`` is not over and the one shown is over, or ``t`` runs now, or
+// ``t`` is newer and the one shown does not run. An older paused task (its event, or the tab's
+// own refresh answering late) must not push a new proposal out of view.
+function displaces(shown, t) {
+  if (!shown) return true;
+  if (shown.id === t.id || FINAL.has(t.state)) return false;
+  return FINAL.has(shown.state) || t.state === "running" || (t.id > shown.id && shown.state !== "running");
+}
+
 // A "task" event: TaskOut without the path, with the latest error and the measured tool.
 export function onTaskEvent(ev) {
-  const shown = M.task;
-  // Another task: shown if none is, or the one shown is over (another client's, or a restart).
-  if (!shown || (shown.id !== ev.id && (FINAL.has(shown.state) || shown.state === "planned") && !FINAL.has(ev.state))) {
-    showTask(ev);
-  }
+  if (displaces(M.task, ev)) showTask(ev);
   if (!M.task || M.task.id !== ev.id) return;
   if (!FINAL.has(M.task.state) && FINAL.has(ev.state)) loadTrace(ev.id, { replace: true });
   M.task = { ...M.task, ...ev };
@@ -335,7 +341,11 @@ export async function refreshMotion() {
     const { tasks } = await api("/tasks");
     const running = tasks.find((t) => t.state === "running" || t.state === "paused");
     const pick = running || (M.task ? tasks.find((t) => t.id === M.task.id) : tasks[0]);
-    if (pick) showTask(await api(`/tasks/${pick.id}`));
+    if (pick) {
+      const task = await api(`/tasks/${pick.id}`);
+      // An event may have shown another task while these answers were on their way.
+      if (!M.task || M.task.id === task.id || displaces(M.task, task)) showTask(task);
+    }
   } catch (e) {
     if (!(e instanceof ApiError && e.status === 404)) notify(`tasks: ${e.message}`);
   }
