@@ -37,8 +37,10 @@ def _free_port() -> int:
 
 @pytest.fixture(scope="module")
 def svc(tmp_path_factory) -> Iterator[Service]:
-    """A service with its viewer, and a calibration in force."""
-    with running_service(tmp_path_factory.mktemp("scene-motion"), viewer_port=_free_port()) as s:
+    """A service with its viewer, and a calibration in force. Never faster than real time: the
+    viewer's loop (the gizmo's heartbeat) runs in real time, so the 200 ms teleop watchdog must be
+    200 real ms (at the 4x speed-up it was 50, which a loaded machine's loop jitter exceeds)."""
+    with running_service(tmp_path_factory.mktemp("scene-motion"), viewer_port=_free_port(), stepped_speedup=1.0) as s:
         sid = s.new_session(simulated_poses(12))
         assert s.post(f"/calibrations/{sid}/solve", role="technician").status_code == 200
         assert s.post(f"/calibrations/{sid}/activate", role="technician").status_code == 200
@@ -176,7 +178,16 @@ def test_dragging_the_gizmo_teleoperates_and_its_end_holds(svc):
         svc.wait_for(lambda: clock() - still_from > 0.6, timeout_s=5, what="0.6 s of a still, held gizmo")
         status = svc.get("/teleop").json()
         assert status["engaged"], status  # the viewer's heartbeat kept the operator present
-        np.testing.assert_allclose(truth() - start, [0.2 * 20.0, 0.0, 0.0], atol=0.3)
+        # The tool gets there at the filter's speed (4 mm/s at least): judged once it has had the
+        # service's time to (a busy machine slows the stepped clock, so the drag itself may have
+        # taken little of it), still engaged all the way.
+        moved = svc.wait_for(
+            lambda: abs((d := truth() - start)[0] - 0.2 * 20.0) < 0.3 and d.tolist(),
+            timeout_s=5,
+            what="the tool 4 mm along x",
+        )
+        np.testing.assert_allclose(moved, [0.2 * 20.0, 0.0, 0.0], atol=0.3)
+        assert svc.get("/teleop").json()["engaged"]
         viewer.gizmo.end()
         status = svc.get("/teleop").json()
         assert not status["engaged"] and status["hold_reason"] == "deadman released", status
