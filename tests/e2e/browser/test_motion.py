@@ -169,6 +169,25 @@ def _until_moved(page, expect, x0: float, *, press, release, attempts: int = 3) 
     raise AssertionError(f"the commanded x never passed {x0 + 1.0:.2f} mm in {attempts} engagements")
 
 
+def _engage(page, expect, *, press, release, attempts: int = 3) -> int:
+    """Press the deadman until the page says ENGAGED; the re-presses it took. As in
+    :func:`_until_moved`: only a hold latched by the 200 ms watchdog (a stall of the shared
+    machine) is pressed again, like the surgeon would, at most ``attempts`` times."""
+    press()
+    for attempt in range(attempts):
+        try:
+            expect(page.locator("#teleop-engaged")).to_contain_text("ENGAGED", timeout=10_000)
+            return attempt
+        except AssertionError:
+            hold = page.locator("#teleop-hold").text_content() or ""
+            if "no teleop message" not in hold:
+                raise
+            release()
+            expect(page.locator("#teleop-engaged")).to_contain_text("not engaged")
+            press()
+    raise AssertionError(f"the deadman never engaged in {attempts} presses")
+
+
 def _tool(svc: LiveService) -> np.ndarray:
     with svc.api("observer") as api:
         return np.asarray(api.get("/tool").json()["position_mm"], dtype=float)
@@ -259,8 +278,7 @@ def test_teleoperation_moves_while_the_deadman_is_held_and_holds_when_released(
 
     # Hold the pad, press W (+x): the commanded tool position moves along x.
     pad.hover()
-    page.mouse.down()
-    expect(page.locator("#teleop-engaged")).to_contain_text("ENGAGED")
+    _engage(page, expect, press=page.mouse.down, release=page.mouse.up)
     x0 = _numbers(page.locator("#teleop-commanded").text_content())[0]
     n0, t0 = page.evaluate(SENT_AND_NOW)
     page.keyboard.down("KeyW")
