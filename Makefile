@@ -54,7 +54,7 @@ $(CHROMIUM):
 # skip with the reason), unless HYBRIDCAL_TEST_POSTGRES_URL already names one.
 test: $(STAMP) $(BROWSER)
 	$(if $(HYBRIDCAL_TEST_POSTGRES_URL),,bash .ci/postgres maybe) env OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 \
-	  $(BIN)/python -m pytest -n 2 --dist loadgroup --no-loadscope-reorder --durations=15
+	  $(BIN)/python -m pytest -n 2 --dist loadgroup --durations=15
 
 # `make test`, the PostgreSQL cases (tests/db_backends.py) required: where no cluster can be had,
 # they fail instead of being skipped (as in CI).

@@ -40,22 +40,6 @@ def pytest_collection_modifyitems(config, items):
             if callspec is not None and callspec.params.get("backend") == "postgresql":
                 group += ":postgresql"  # no brackets: xdist takes a group ending in "]" for a test id
             item.add_marker(pytest.mark.xdist_group(group))
-    # The longest group first (``make test`` passes --no-loadscope-reorder, so xdist hands the
-    # groups out in this order): the browser group (~3.5 min on one worker) starts at once beside
-    # the rest, instead of last, where it left one worker running alone at the end. A stable sort: a
-    # module's tests keep their order.
-    items.sort(key=lambda item: _start_rank(item.nodeid))
-
-
-#: tests/e2e/<folder>/: how early its groups start (lower first); everything else after them. Only
-#: the browser group: beside the real-server process modules at the start, its real-time steps
-#: (teleoperation's 200 ms watchdog, the gizmo) failed three CI runs in a row.
-_START_FIRST = {"browser": 0}
-
-
-def _start_rank(nodeid: str) -> int:
-    parts = nodeid.split("/")
-    return _START_FIRST.get(parts[2], 9) if len(parts) > 3 and parts[:2] == ["tests", "e2e"] else 9
 
 
 @pytest.fixture(scope="session")
