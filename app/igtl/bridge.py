@@ -368,24 +368,23 @@ class IgtlBridge:
         self._sent[key] = value
         return True
 
+    def _send_in_force(self, device: str, what: str, in_force, T) -> None:
+        """``device``'s transform ``T`` (4, 4) of the ``what`` in force (its ``id``) and an OK
+        status, or, with none in force, only a not-found status."""
+        if in_force is None:
+            self._queue(m.status_message(device, m.STATUS_NOT_FOUND, f"no {what} in force", error_name="none"))
+            return
+        self._queue(m.transform_message(device, T, timestamp=time.time()))
+        self._queue(m.status_message(device, m.STATUS_OK, f"{what} {in_force.id} in force"))
+
     def _send_slow_state(self) -> None:
         sup = self.rt.supervisor
         cal = sup.calibration
         if self._changed("calibration", cal):
-            if cal is None:
-                self._queue(m.status_message("SerialBaseToCamera", m.STATUS_NOT_FOUND, "no calibration in force",
-                                             error_name="none"))  # fmt: skip
-            else:
-                self._queue(m.transform_message("SerialBaseToCamera", cal.T_a, timestamp=time.time()))
-                self._queue(m.status_message("SerialBaseToCamera", m.STATUS_OK, f"calibration {cal.id} in force"))
+            self._send_in_force("SerialBaseToCamera", "calibration", cal, None if cal is None else cal.T_a)
         reg = sup.registration
         if self._changed("registration", reg):
-            if reg is None:
-                self._queue(m.status_message("ModelToCamera", m.STATUS_NOT_FOUND, "no registration in force",
-                                             error_name="none"))  # fmt: skip
-            else:
-                self._queue(m.transform_message("ModelToCamera", reg.T_camera_model, timestamp=time.time()))
-                self._queue(m.status_message("ModelToCamera", m.STATUS_OK, f"registration {reg.id} in force"))
+            self._send_in_force("ModelToCamera", "registration", reg, None if reg is None else reg.T_camera_model)
             self._send_bone_model(reg)
         regions = sup.regions
         if self._changed("regions", regions):  # replaced whole on every change

@@ -11,6 +11,7 @@ the service must answer bad input with a 4xx, never an internal error.
 
 from __future__ import annotations
 
+import socket
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -143,6 +144,13 @@ def running_service(data_dir: Path, **settings) -> Iterator[Service]:
         svc = Service(app, client, s, tokens)
         svc.wait_for(lambda: svc.get("/tool").json()["tracking_fresh"], what="fresh tracking after start")
         yield svc
+
+
+def free_port() -> int:
+    """A free TCP port on loopback now (for a viewer or a bridge the service should start on)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 BACKSTOP_S = 120.0  # real seconds: a stepped clock that stops advancing must not hang the suite

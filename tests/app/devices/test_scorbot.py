@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import os
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -23,6 +21,9 @@ from app.supervisor.table import Event, Mode
 from calib_core.errors import InputError
 from calib_core.formats import default_robot
 
+from ...e2e.process.process_support import start_acl_simulator
+from ...e2e.process.process_support import wait_until as _wait_until
+
 WAIT_S = 30.0  # for conditions on a shared machine: generous, never a measured duration
 ROBOT = default_robot()
 CONFIG = ScorbotConfig.load()  # the shipped ER-4u defaults
@@ -30,12 +31,7 @@ ROOT = Path(__file__).resolve().parents[3]
 
 
 def wait_until(predicate, timeout: float = WAIT_S) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.02)
-    return bool(predicate())
+    return _wait_until(predicate, timeout, 0.02)
 
 
 class FakeClock:
@@ -177,24 +173,9 @@ def test_a_lost_heartbeat_latches_fault_with_its_reason(sim):
         robot.close()
 
 
-def _start_sim_process(link: Path) -> subprocess.Popen:
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "app.devices.acl_sim", "--link", str(link)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL,
-        text=True,
-        cwd=ROOT,
-        env={**os.environ, "PYTHONPATH": str(ROOT)},
-    )
-    path = proc.stdout.readline().strip()
-    assert path.startswith("/dev/"), path
-    assert wait_until(lambda: os.path.realpath(link) == path)
-    return proc
-
-
 def test_the_adapter_reconnects_after_the_controller_is_killed_and_restarted(tmp_path):
     link = tmp_path / "scorbot"
-    proc = _start_sim_process(link)
+    proc = start_acl_simulator(link, WAIT_S)
     robot = ScorbotRobot(str(link), ROBOT, CONFIG).start()
     try:
         assert robot.fault() is None
@@ -203,7 +184,7 @@ def test_the_adapter_reconnects_after_the_controller_is_killed_and_restarted(tmp
         assert wait_until(lambda: robot.fault() is not None)
         assert str(link) in robot.fault()
         before = robot.heartbeat()
-        proc = _start_sim_process(link)  # a new pty behind the same path
+        proc = start_acl_simulator(link, WAIT_S)  # a new pty behind the same path
         assert wait_until(lambda: robot.fault() is None and robot.heartbeat() > before)
         q, p = np.array([0.1, 0.2, -0.1, 0.0, 0.1]), np.array([5.0, 5.0, 5.0])
         robot.command(q, p)  # and it drives the arm again

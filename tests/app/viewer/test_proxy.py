@@ -9,7 +9,6 @@ side speaks viser's own protocol (its subprotocol, msgpack messages) through the
 from __future__ import annotations
 
 import logging
-import socket
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -23,22 +22,16 @@ from app.db import ApiToken
 from app.tickets import ViewerSessions
 from app.viewer import proxy
 
-from ..api.service_support import API, Service, running_service
+from ..api.service_support import API, Service, free_port, running_service
 
 SUBPROTOCOL = f"viser-v{viser.__version__}"
 INDEX = Path(viser.__file__).parent / "client" / "build" / "index.html"
 GIZMO = "/camera/teleop_gizmo"
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def svc(tmp_path_factory) -> Iterator[Service]:
-    with running_service(tmp_path_factory.mktemp("proxy"), viewer_port=_free_port(), host="0.0.0.0") as s:
+    with running_service(tmp_path_factory.mktemp("proxy"), viewer_port=free_port(), host="0.0.0.0") as s:
         yield s
 
 

@@ -9,7 +9,6 @@ to 1e-4 mm (float32 at 1.2 m resolves ~0.1 µm).
 from __future__ import annotations
 
 import logging
-import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -25,13 +24,9 @@ from app.supervisor.regions import Box, Capsule, Sphere, icosphere
 from app.viewer import PortInUse, check_port_free
 from app.viewer.geometry import MM, RISK_COLORS, arm_points, residual_colors, triglide_drawing
 
+from ..api.service_support import free_port
+
 FLOAT32_MM = 1e-4
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wait_for(predicate: Callable[[], object], *, timeout_s: float = 5.0, what: str = "condition"):

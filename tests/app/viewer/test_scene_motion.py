@@ -7,7 +7,6 @@ Read back through viser's handles (float32 metres: positions to 1e-4 mm)."""
 
 from __future__ import annotations
 
-import socket
 import time
 from collections.abc import Iterator
 
@@ -24,15 +23,9 @@ from app.viewer.geometry import (
     trace_segments,
 )
 
-from ..api.service_support import Service, running_service, simulated_poses
+from ..api.service_support import Service, free_port, running_service, simulated_poses
 
 FLOAT32_MM = 1e-4
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +33,7 @@ def svc(tmp_path_factory) -> Iterator[Service]:
     """A service with its viewer, and a calibration in force. Never faster than real time: the
     viewer's loop (the gizmo's heartbeat) runs in real time, so the 200 ms teleop watchdog must be
     200 real ms (at the 4x speed-up it was 50, which a loaded machine's loop jitter exceeds)."""
-    with running_service(tmp_path_factory.mktemp("scene-motion"), viewer_port=_free_port(), stepped_speedup=1.0) as s:
+    with running_service(tmp_path_factory.mktemp("scene-motion"), viewer_port=free_port(), stepped_speedup=1.0) as s:
         sid = s.new_session(simulated_poses(12))
         assert s.post(f"/calibrations/{sid}/solve", role="technician").status_code == 200
         assert s.post(f"/calibrations/{sid}/activate", role="technician").status_code == 200

@@ -147,8 +147,9 @@ SENT_AND_NOW = "() => [parseInt(document.querySelector('#teleop-sent').textConte
 MOVED_X = "x0 => parseFloat(document.querySelector('#teleop-commanded').textContent) > x0 + 1.0"
 
 
-def _until_moved(page, expect, x0: float, *, press, release, attempts: int = 3) -> int:
-    """Wait for the commanded x to pass ``x0`` + 1 mm; the re-engages it took.
+def _through_latches(page, expect, wait, *, press, release, what: str, attempts: int = 3) -> int:
+    """``wait()`` (it raises when its condition does not come), pressing the deadman again where
+    it timed out because the hold latched; the re-presses it took.
 
     A shared machine can stall the page or the service past the 200 ms watchdog: the hold then
     latches, as it must, and, like the surgeon, the test releases and presses again (at most
@@ -156,36 +157,34 @@ def _until_moved(page, expect, x0: float, *, press, release, attempts: int = 3) 
     stepped time in tests/app/motion/test_controller.py; here the page's driving is."""
     for attempt in range(attempts):
         try:
-            page.wait_for_function(MOVED_X, arg=x0, polling=100, timeout=15_000)
+            wait()
             return attempt
-        except PlaywrightTimeoutError:
+        except (PlaywrightTimeoutError, AssertionError):
             hold = page.locator("#teleop-hold").text_content() or ""
             if "no teleop message" not in hold:
                 raise
             release()
             expect(page.locator("#teleop-engaged")).to_contain_text("not engaged")
             press()
-            expect(page.locator("#teleop-engaged")).to_contain_text("ENGAGED")
-    raise AssertionError(f"the commanded x never passed {x0 + 1.0:.2f} mm in {attempts} engagements")
+    raise AssertionError(f"{what} in {attempts} engagements")
 
 
-def _engage(page, expect, *, press, release, attempts: int = 3) -> int:
-    """Press the deadman until the page says ENGAGED; the re-presses it took. As in
-    :func:`_until_moved`: only a hold latched by the 200 ms watchdog (a stall of the shared
-    machine) is pressed again, like the surgeon would, at most ``attempts`` times."""
+def _until_moved(page, expect, x0: float, *, press, release) -> int:
+    """Wait for the commanded x to pass ``x0`` + 1 mm, engaged; the re-engages it took."""
+
+    def moved() -> None:
+        expect(page.locator("#teleop-engaged")).to_contain_text("ENGAGED")
+        page.wait_for_function(MOVED_X, arg=x0, polling=100, timeout=15_000)
+
+    what = f"the commanded x never passed {x0 + 1.0:.2f} mm"
+    return _through_latches(page, expect, moved, press=press, release=release, what=what)
+
+
+def _engage(page, expect, *, press, release) -> int:
+    """Press the deadman until the page says ENGAGED; the re-presses it took."""
     press()
-    for attempt in range(attempts):
-        try:
-            expect(page.locator("#teleop-engaged")).to_contain_text("ENGAGED", timeout=10_000)
-            return attempt
-        except AssertionError:
-            hold = page.locator("#teleop-hold").text_content() or ""
-            if "no teleop message" not in hold:
-                raise
-            release()
-            expect(page.locator("#teleop-engaged")).to_contain_text("not engaged")
-            press()
-    raise AssertionError(f"the deadman never engaged in {attempts} presses")
+    engaged = lambda: expect(page.locator("#teleop-engaged")).to_contain_text("ENGAGED", timeout=10_000)  # noqa: E731
+    return _through_latches(page, expect, engaged, press=press, release=release, what="the deadman never engaged")
 
 
 def _tool(svc: LiveService) -> np.ndarray:

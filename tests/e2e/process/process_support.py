@@ -180,6 +180,27 @@ def wait_until(predicate, timeout: float, interval: float = 0.05) -> bool:
     return bool(predicate())
 
 
+ROOT = Path(__file__).resolve().parents[3]
+
+
+def start_acl_simulator(link: Path, timeout: float = 30.0) -> subprocess.Popen:
+    """The ACL simulator as a process of its own (``python -m app.devices.acl_sim``), answering on
+    a pty that ``link`` points to once this returns (a restarted one: a new pty behind the same
+    path)."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "app.devices.acl_sim", "--link", str(link)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        cwd=ROOT,
+        env={**ENV, "PYTHONPATH": str(ROOT)},
+    )
+    path = proc.stdout.readline().strip()
+    assert path.startswith("/dev/"), path
+    assert wait_until(lambda: os.path.realpath(link) == path, timeout)
+    return proc
+
+
 def audit_entries(client: httpx.Client, headers: dict) -> tuple[list[dict], dict]:
     """Every stored audit entry (paging through GET /audit) and the verification of the chain."""
     entries: list[dict] = []

@@ -9,9 +9,6 @@ from __future__ import annotations
 
 import os
 import signal
-import subprocess
-import sys
-from pathlib import Path
 
 import cv2
 import httpx
@@ -19,24 +16,15 @@ import numpy as np
 
 from calib_core.vision.camera import default_stereo_camera
 
-from .process_support import ENV, audit_entries, auth, create_token, wait_until
+from .process_support import audit_entries, auth, create_token, start_acl_simulator, wait_until
 
-ROOT = Path(__file__).resolve().parents[3]
 WAIT_S = 60.0
 
 
 def test_serve_starts_with_the_serial_robot_and_a_camera_source_and_faults_when_the_controller_dies(servers, tmp_path):
     link = tmp_path / "scorbot"
-    sim = subprocess.Popen(
-        [sys.executable, "-m", "app.devices.acl_sim", "--link", str(link)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL,
-        text=True,
-        cwd=ROOT,
-        env={**ENV, "PYTHONPATH": str(ROOT)},
-    )
+    sim = start_acl_simulator(link)
     try:
-        assert sim.stdout.readline().startswith("/dev/")
         stereo = default_stereo_camera()
         stereo.save(tmp_path / "stereo.yaml")
         frames = tmp_path / "frames"
